@@ -1,0 +1,1 @@
+"""s2t_gym: trajectory prediction as a Gymnasium benchmark."""

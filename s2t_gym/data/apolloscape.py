@@ -1,0 +1,363 @@
+"""ApolloScape trajectory files: parsing, validation and windowing into ``SceneBatch``.
+
+A sequence file has one line per object per frame, space separated::
+
+    frame_id object_id object_type x y z length width height heading
+
+Types: 1 small vehicle, 2 big vehicle, 3 pedestrian, 4 cyclist, 5 others; frames are 0.5 s
+apart. Every malformed line is an error naming the file, the line and the field.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from s2t_gym.data.scenes import (
+    CATEGORIES,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    NUM_FEATURES,
+    WINDOW_STEPS,
+    SceneBatch,
+)
+
+COLUMNS = (
+    "frame_id",
+    "object_id",
+    "object_type",
+    "x",
+    "y",
+    "z",
+    "length",
+    "width",
+    "height",
+    "heading",
+)
+_INTEGER_COLUMNS = (0, 1, 2)
+DATA_DIR_VARIABLE = "S2T_APOLLOSCAPE_DIR"
+TRAIN_SUBDIR = "prediction_train"
+TEST_FILE = Path("prediction_test") / "prediction_test.txt"
+
+
+class DataFormatError(ValueError):
+    """A sequence file is malformed; the message names the file, line and field."""
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """All rows of one sequence file, one row per (frame, object)."""
+
+    name: str
+    frame_id: np.ndarray
+    """(R,) int64."""
+    object_id: np.ndarray
+    """(R,) int64."""
+    object_type: np.ndarray
+    """(R,) int64, one of ``CATEGORIES``."""
+    position: np.ndarray
+    """(R, 2) float64, global x, y in metres."""
+    length: np.ndarray
+    """(R,) float64, metres."""
+    width: np.ndarray
+    """(R,) float64, metres."""
+    heading: np.ndarray
+    """(R,) float64, radians."""
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.frame_id.shape[0])
+
+    @staticmethod
+    def from_columns(
+        name: str,
+        frame_id: np.ndarray,
+        object_id: np.ndarray,
+        object_type: np.ndarray,
+        position: np.ndarray,
+        length: np.ndarray,
+        width: np.ndarray,
+        heading: np.ndarray,
+    ) -> Sequence:
+        """Build a sequence from in-memory columns (e.g. a simulator), validated like a file."""
+        table = np.column_stack(
+            [
+                np.asarray(frame_id, np.float64),
+                np.asarray(object_id, np.float64),
+                np.asarray(object_type, np.float64),
+                np.asarray(position, np.float64).reshape(-1, 2),
+                np.zeros(len(frame_id)),
+                np.asarray(length, np.float64),
+                np.asarray(width, np.float64),
+                np.zeros(len(frame_id)),
+                np.asarray(heading, np.float64),
+            ]
+        )
+        return _sequence_from_table(name, table, np.arange(1, len(table) + 1))
+
+
+def _parse_error(path: str, line_number: int, message: str) -> DataFormatError:
+    return DataFormatError(f"{path}, line {line_number}: {message}")
+
+
+def _locate_bad_token(path: str, lines: list[str], numbers: np.ndarray) -> DataFormatError:
+    for line, number in zip(lines, numbers, strict=True):
+        tokens = line.split()
+        if len(tokens) != len(COLUMNS):
+            return _parse_error(
+                path,
+                int(number),
+                f"expected {len(COLUMNS)} fields ({' '.join(COLUMNS)}), got {len(tokens)}",
+            )
+        for column, token in zip(COLUMNS, tokens, strict=True):
+            try:
+                float(token)
+            except ValueError:
+                return _parse_error(path, int(number), f"field {column}: {token!r} is not a number")
+    return DataFormatError(f"{path}: could not parse the file")
+
+
+def parse_sequence_text(text: str, name: str) -> Sequence:
+    """Parse the text of a sequence file; ``name`` is used in error messages."""
+    try:
+        table = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        table = None
+    lines = text.splitlines()
+    numbers = np.array([i for i, line in enumerate(lines, 1) if line.strip()], np.int64)
+    if numbers.size == 0:
+        raise DataFormatError(f"{name}: the file is empty; expected lines of {' '.join(COLUMNS)}")
+    if table is None or table.shape != (numbers.size, len(COLUMNS)):
+        raise _locate_bad_token(name, [lines[i - 1] for i in numbers], numbers)
+    return _sequence_from_table(name, table, numbers)
+
+
+def _sequence_from_table(name: str, table: np.ndarray, numbers: np.ndarray) -> Sequence:
+    finite = np.isfinite(table)
+    if not finite.all():
+        row, column = np.argwhere(~finite)[0]
+        raise _parse_error(
+            name, int(numbers[row]), f"field {COLUMNS[column]}: {table[row, column]} is not finite"
+        )
+    for column in _INTEGER_COLUMNS:
+        values = table[:, column]
+        bad = np.flatnonzero(values != np.round(values))
+        if bad.size:
+            raise _parse_error(
+                name,
+                int(numbers[bad[0]]),
+                f"field {COLUMNS[column]}: {values[bad[0]]} is not an integer",
+            )
+    object_type = table[:, 2].astype(np.int64)
+    unknown = np.flatnonzero(~np.isin(object_type, CATEGORIES))
+    if unknown.size:
+        raise _parse_error(
+            name,
+            int(numbers[unknown[0]]),
+            f"field object_type: unknown type {object_type[unknown[0]]}, expected one of "
+            f"{', '.join(map(str, CATEGORIES))}",
+        )
+    frame_id = table[:, 0].astype(np.int64)
+    object_id = table[:, 1].astype(np.int64)
+    key = np.stack([frame_id, object_id], axis=1)
+    order = np.lexsort((object_id, frame_id))
+    sorted_key = key[order]
+    repeated = np.flatnonzero((sorted_key[1:] == sorted_key[:-1]).all(axis=1))
+    if repeated.size:
+        first, second = sorted(numbers[order[[repeated[0], repeated[0] + 1]]])
+        raise _parse_error(
+            name,
+            int(second),
+            f"fields frame_id, object_id: duplicate row for frame {sorted_key[repeated[0], 0]}, "
+            f"object {sorted_key[repeated[0], 1]} (first at line {first})",
+        )
+    return Sequence(
+        name=name,
+        frame_id=frame_id,
+        object_id=object_id,
+        object_type=object_type,
+        position=table[:, 3:5].copy(),
+        length=table[:, 6].copy(),
+        width=table[:, 7].copy(),
+        heading=table[:, 9].copy(),
+    )
+
+
+def read_sequence(path: str | os.PathLike[str]) -> Sequence:
+    """Read and validate one ApolloScape sequence file (training or test)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise DataFormatError(f"{path}: cannot read the file ({error.strerror})") from error
+    return parse_sequence_text(text, str(path))
+
+
+def resolve_data_dir(data_dir: str | os.PathLike[str] | None = None) -> Path:
+    """The ApolloScape folder: ``data_dir``, else ``$S2T_APOLLOSCAPE_DIR``.
+
+    The folder holds ``prediction_train/`` and ``prediction_test/``.
+    """
+    chosen = data_dir if data_dir is not None else os.environ.get(DATA_DIR_VARIABLE)
+    if chosen is None:
+        raise FileNotFoundError(
+            f"no ApolloScape folder given: pass --data-dir DIR or set {DATA_DIR_VARIABLE}"
+        )
+    path = Path(chosen)
+    if not (path / TRAIN_SUBDIR).is_dir() and not (path / TEST_FILE).is_file():
+        raise FileNotFoundError(
+            f"{path}: not an ApolloScape folder (expected {TRAIN_SUBDIR}/ or {TEST_FILE})"
+        )
+    return path
+
+
+def train_files(data_dir: str | os.PathLike[str] | None = None) -> list[Path]:
+    """All training sequence files, sorted by name."""
+    folder = resolve_data_dir(data_dir) / TRAIN_SUBDIR
+    files = sorted(folder.glob("*.txt"))
+    if not files:
+        raise FileNotFoundError(f"{folder}: no sequence files (*.txt)")
+    return files
+
+
+def select_files(
+    data_dir: str | os.PathLike[str] | None, names: Iterable[str] | None = None
+) -> list[Path]:
+    """Training files by name (``result_9048_1_frame.txt`` or its stem), or all of them."""
+    files = train_files(data_dir)
+    if names is None:
+        return files
+    by_name = {f.name: f for f in files} | {f.stem: f for f in files}
+    chosen = []
+    for name in names:
+        if Path(name).is_file():
+            chosen.append(Path(name))
+        elif name in by_name:
+            chosen.append(by_name[name])
+        else:
+            raise FileNotFoundError(
+                f"{name}: no such training sequence; names look like {files[0].name}"
+            )
+    return chosen
+
+
+def test_file(data_dir: str | os.PathLike[str] | None = None) -> Path:
+    """The official test histories ``prediction_test/prediction_test.txt``."""
+    path = resolve_data_dir(data_dir) / TEST_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the official test file is missing")
+    return path
+
+
+def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> SceneBatch:
+    """Cut windows out of a sequence; ``window_frames`` is (W, WINDOW_STEPS) frame ids."""
+    objects, object_index = np.unique(sequence.object_id, return_inverse=True)
+    num_frames = int(max(sequence.frame_id.max(), window_frames.max()) - frame_base + 1)
+    grid = np.full((num_frames + 1, objects.size), -1, np.int64)
+    grid[sequence.frame_id - frame_base, object_index] = np.arange(sequence.num_rows)
+    # Frame ids outside the file point at the last (all-missing) grid row.
+    frame_rows = window_frames - frame_base
+    frame_rows = np.where((frame_rows >= 0) & (frame_rows < num_frames), frame_rows, num_frames)
+    rows = grid[frame_rows]  # (W, WINDOW_STEPS, M)
+    in_history = (rows[:, :HISTORY_STEPS] >= 0).any(axis=1)  # (W, M)
+    width = max(int(in_history.sum(axis=1).max()), 1)
+    # Stable sort puts each window's agents first, in order of object id.
+    slots = np.argsort(~in_history, axis=1, kind="stable")[:, :width]  # (W, N)
+    used = np.take_along_axis(in_history, slots, axis=1)  # (W, N)
+    rows = np.take_along_axis(rows, slots[:, None, :], axis=2).transpose(0, 2, 1)  # (W, N, T)
+    present = (rows >= 0) & used[:, :, None]
+    safe = np.where(present, rows, 0)
+
+    history_mask = present[:, :, :HISTORY_STEPS]
+    future_mask = present[:, :, HISTORY_STEPS:]
+    position = sequence.position[safe]  # (W, N, T, 2)
+    last = history_mask[:, :, -1]
+    weights = last
+    offset = np.zeros((rows.shape[0], 2))
+    count = weights.sum(axis=1)
+    has_any = count > 0
+    offset[has_any] = (position[:, :, HISTORY_STEPS - 1] * weights[:, :, None]).sum(axis=1)[
+        has_any
+    ] / count[has_any, None]
+    fallback = ~has_any
+    if fallback.any():
+        seen = history_mask[fallback]
+        offset[fallback] = (position[fallback, :, :HISTORY_STEPS] * seen[..., None]).sum(
+            axis=(1, 2)
+        ) / seen.sum(axis=(1, 2))[:, None]
+    local = position - offset[:, None, None, :]
+
+    history = np.zeros(history_mask.shape + (NUM_FEATURES,), np.float32)
+    h = slice(0, HISTORY_STEPS)
+    history[..., 0:2] = local[:, :, h]
+    history[..., 2] = sequence.length[safe[:, :, h]]
+    history[..., 3] = sequence.width[safe[:, :, h]]
+    history[..., 4] = sequence.heading[safe[:, :, h]]
+    history[..., 5] = sequence.object_type[safe[:, :, h]]
+    history *= history_mask[..., None]
+
+    types = np.where(present, sequence.object_type[safe], 0)
+    last_seen = HISTORY_STEPS - 1 - np.argmax(history_mask[:, :, ::-1], axis=2)
+    category = np.take_along_axis(types[:, :, :HISTORY_STEPS], last_seen[..., None], axis=2)[..., 0]
+    future = np.where(future_mask[..., None], local[:, :, HISTORY_STEPS:], 0.0).astype(np.float32)
+    return SceneBatch(
+        history=history,
+        history_mask=history_mask,
+        category=np.where(used, category, 0).astype(np.int64),
+        future=future,
+        future_mask=future_mask,
+        future_category=types[:, :, HISTORY_STEPS:].astype(np.int64),
+        agent_mask=used,
+        agent_id=np.where(used, objects[slots], -1).astype(np.int64),
+        frame_id=window_frames.astype(np.int64),
+        offset=offset,
+        source=np.array([sequence.name] * rows.shape[0], dtype=object),
+    )
+
+
+def make_windows(sequence: Sequence, stride: int = 1) -> SceneBatch:
+    """Every window of 6 history + 6 future consecutive frames, starting every ``stride`` frames.
+
+    Windows are cut over the file's frame-id range, so every window has all twelve frames;
+    a file shorter than twelve frames gives an empty batch.
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride}")
+    first, last = int(sequence.frame_id.min()), int(sequence.frame_id.max())
+    starts = np.arange(first, last - WINDOW_STEPS + 2, stride)
+    frames = starts[:, None] + np.arange(WINDOW_STEPS)[None, :]
+    if frames.size == 0:
+        return SceneBatch.empty()
+    return _gather(sequence, frames, first)
+
+
+def make_test_windows(sequence: Sequence) -> SceneBatch:
+    """The official test file's scenes: runs of 6 consecutive history frames each.
+
+    The 6 frame ids after each run's last frame are the ones to predict (no ground truth).
+    """
+    frames = np.unique(sequence.frame_id)
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    blocks = []
+    for run in np.split(frames, breaks):
+        if run.size % HISTORY_STEPS:
+            raise DataFormatError(
+                f"{sequence.name}: frames {run[0]}..{run[-1]} form a run of {run.size} frames, "
+                f"not a multiple of {HISTORY_STEPS} history frames"
+            )
+        blocks.append(run.reshape(-1, HISTORY_STEPS))
+    history = np.concatenate(blocks)
+    future = history[:, -1:] + np.arange(1, FUTURE_STEPS + 1)[None, :]
+    return _gather(sequence, np.concatenate([history, future], axis=1), int(frames[0]))
+
+
+def load_windows(files: Iterable[str | os.PathLike[str]], stride: int = 1) -> SceneBatch:
+    """Read, validate and window several sequence files into one batch."""
+    batches = [make_windows(read_sequence(f), stride) for f in files]
+    batches = [b for b in batches if b.batch_size] or [SceneBatch.empty()]
+    return SceneBatch.concatenate(batches)

@@ -1,0 +1,119 @@
+"""The predictor interface and the registry that names predictors.
+
+A predictor maps an observation dict (the env's, or ``SceneBatch.observation()``) to the
+future x, y of every agent slot, in the observation's (centred) coordinates::
+
+    history       (B, N, 6, 6) float32  x, y, length, width, heading, category
+    history_mask  (B, N, 6)    0/1      the agent was observed at that frame
+    category      (B, N)       int      category at the last observed frame, 0 for padding
+    ->            (B, N, 6, 2) float32  predicted x, y at the 6 future frames
+
+The batch axis is optional: an unbatched observation gives an unbatched prediction.
+"""
+
+from __future__ import annotations
+
+import difflib
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import ClassVar
+
+import numpy as np
+
+from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
+
+OBSERVATION_KEYS = ("history", "history_mask", "category")
+
+
+class Predictor(ABC):
+    """Base class of every predictor; subclasses implement ``predict_batch``."""
+
+    name: ClassVar[str] = ""
+
+    def predict(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Predict the future of every agent slot of a (batched or single) observation."""
+        missing = [key for key in OBSERVATION_KEYS if key not in observation]
+        if missing:
+            raise KeyError(f"observation lacks {missing}; expected keys {OBSERVATION_KEYS}")
+        history = np.asarray(observation["history"], np.float32)
+        batched = history.ndim == 4
+        if not batched:
+            history = history[None]
+        if history.ndim != 4 or history.shape[2:] != (HISTORY_STEPS, NUM_FEATURES):
+            raise ValueError(
+                f"observation['history']: expected shape ([B,] N, {HISTORY_STEPS}, "
+                f"{NUM_FEATURES}), got {np.shape(observation['history'])}"
+            )
+        b, n = history.shape[:2]
+        history_mask = np.asarray(observation["history_mask"]).astype(bool).reshape(-1)
+        category = np.asarray(observation["category"]).astype(np.int64).reshape(-1)
+        if history_mask.size != b * n * HISTORY_STEPS or category.size != b * n:
+            raise ValueError(
+                f"observation['history_mask'] and ['category']: expected shapes "
+                f"({b}, {n}, {HISTORY_STEPS}) and ({b}, {n}) to match 'history', got "
+                f"{np.shape(observation['history_mask'])} and {np.shape(observation['category'])}"
+            )
+        prediction = self.predict_batch(
+            history, history_mask.reshape(b, n, HISTORY_STEPS), category.reshape(b, n)
+        )
+        prediction = np.asarray(prediction, np.float32)
+        if prediction.shape != (b, n, FUTURE_STEPS, 2):
+            raise RuntimeError(
+                f"{type(self).__name__}.predict_batch returned shape {prediction.shape}, "
+                f"expected {(b, n, FUTURE_STEPS, 2)}"
+            )
+        return prediction if batched else prediction[0]
+
+    @abstractmethod
+    def predict_batch(
+        self, history: np.ndarray, history_mask: np.ndarray, category: np.ndarray
+    ) -> np.ndarray:
+        """(B, N, 6, 6) float32, (B, N, 6) bool, (B, N) int64 -> (B, N, 6, 2) float32."""
+
+    @classmethod
+    def load(cls, checkpoint: str | None = None) -> Predictor:
+        """The predictor from a checkpoint, or its default (shipped weights, if learned)."""
+        if checkpoint is not None:
+            raise ValueError(f"predictor {cls.name!r} takes no checkpoint, got {checkpoint!r}")
+        return cls()
+
+
+_REGISTRY: dict[str, type[Predictor]] = {}
+
+
+def register_predictor(name: str, predictor_class: type[Predictor]) -> type[Predictor]:
+    """Make ``predictor_class`` available as ``name`` to ``make_predictor`` and the CLI."""
+    if not (isinstance(predictor_class, type) and issubclass(predictor_class, Predictor)):
+        raise TypeError(f"register_predictor: expected a Predictor subclass, got {predictor_class}")
+    _REGISTRY[name] = predictor_class
+    return predictor_class
+
+
+def registered_predictors() -> list[str]:
+    """Names of all registered predictors, sorted."""
+    return sorted(_REGISTRY)
+
+
+def predictor_class(name: str) -> type[Predictor]:
+    """The class registered as ``name``; ``package.module:Class`` imports a user's class."""
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    if ":" in name:
+        import importlib
+
+        module_name, _, class_name = name.partition(":")
+        try:
+            found = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError) as error:
+            raise ValueError(f"cannot import predictor {name!r}: {error}") from error
+        return register_predictor(name, found)
+    close = difflib.get_close_matches(name, _REGISTRY, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise ValueError(
+        f"unknown predictor {name!r}; registered: {', '.join(registered_predictors())}.{hint}"
+    )
+
+
+def make_predictor(name: str, checkpoint: str | None = None) -> Predictor:
+    """Build a registered predictor by name, from ``checkpoint`` or its default weights."""
+    return predictor_class(name).load(checkpoint)
