@@ -9,11 +9,11 @@ from __future__ import annotations
 
 VALIDATION_FILES = (
     "result_9048_1_frame.txt",
-    "result_9050_4_frame.txt",
-    "result_9052_5_frame.txt",
-    "result_9054_2_frame.txt",
-    "result_9055_4_frame.txt",
-    "result_9057_5_frame.txt",
-    "result_9059_8_frame.txt",
-    "result_9061_8_frame.txt",
+    "result_9051_5_frame.txt",
+    "result_9053_11_frame.txt",
+    "result_9054_5_frame.txt",
+    "result_9055_8_frame.txt",
+    "result_9058_6_frame.txt",
+    "result_9061_1_frame.txt",
+    "result_9063_3_frame.txt",
 )
