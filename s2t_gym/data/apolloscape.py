@@ -124,14 +124,14 @@ def _locate_bad_token(path: str, lines: list[str], numbers: np.ndarray) -> DataF
 
 def parse_sequence_text(text: str, name: str) -> Sequence:
     """Parse the text of a sequence file; ``name`` is used in error messages."""
+    if not text.strip():
+        raise DataFormatError(f"{name}: the file is empty; expected lines of {' '.join(COLUMNS)}")
     try:
         table = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, ndmin=2)
     except ValueError:
         table = None
     lines = text.splitlines()
     numbers = np.array([i for i, line in enumerate(lines, 1) if line.strip()], np.int64)
-    if numbers.size == 0:
-        raise DataFormatError(f"{name}: the file is empty; expected lines of {' '.join(COLUMNS)}")
     if table is None or table.shape != (numbers.size, len(COLUMNS)):
         raise _locate_bad_token(name, [lines[i - 1] for i in numbers], numbers)
     return _sequence_from_table(name, table, numbers)

@@ -106,6 +106,8 @@ def predictor_class(name: str) -> type[Predictor]:
             found = getattr(importlib.import_module(module_name), class_name)
         except (ImportError, AttributeError) as error:
             raise ValueError(f"cannot import predictor {name!r}: {error}") from error
+        if not (isinstance(found, type) and issubclass(found, Predictor)):
+            raise ValueError(f"predictor {name!r} is {found!r}, not a Predictor subclass")
         return register_predictor(name, found)
     close = difflib.get_close_matches(name, _REGISTRY, n=1)
     hint = f" Did you mean {close[0]!r}?" if close else ""
