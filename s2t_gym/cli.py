@@ -1,0 +1,282 @@
+"""``s2t-gym``: the command line, a thin layer over the library.
+
+Every subcommand is an entry of ``COMMANDS``: a module and the names of two functions in it,
+``add_arguments(parser)`` and ``run(args) -> exit code``. The module is imported only when its
+subcommand runs, so ``s2t-gym --help`` stays fast. User errors (bad arguments, bad data) are
+raised as ``ValueError`` or ``OSError`` by the library and reported here on one line.
+
+Exit codes: 0 success, 1 a ``--fail-above`` gate failed, 2 bad arguments or data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import sys
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from s2t_gym.atomic import write_text_atomic
+from s2t_gym.metrics import TABLE_COLUMNS
+
+EXIT_OK, EXIT_GATE_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: ``module.add_arguments(parser)`` adds its options, ``module.run(args)``."""
+
+    module: str
+    add_arguments: str
+    run: str
+    help: str
+
+
+COMMANDS: dict[str, Command] = {
+    "evaluate": Command(
+        "s2t_gym.cli",
+        "add_evaluate_arguments",
+        "run_evaluate",
+        "run evaluation episodes of a predictor and print the paper's Table 1 columns",
+    ),
+    "export": Command(
+        "s2t_gym.cli",
+        "add_export_arguments",
+        "run_export",
+        "write an ApolloScape leaderboard submission for the official test file",
+    ),
+}
+
+SOURCES = ("apolloscape",)
+"""Scene sources ``evaluate --source`` accepts, passed on to ``s2t_gym.evaluation``."""
+
+
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--data-dir``, ``--files`` and ``--stride``: which ApolloScape windows to use."""
+    parser.add_argument(
+        "--data-dir",
+        default=None,
+        help="ApolloScape folder holding prediction_train/ and prediction_test/ "
+        "(default: $S2T_APOLLOSCAPE_DIR)",
+    )
+    parser.add_argument(
+        "--files",
+        nargs="+",
+        default=None,
+        metavar="F",
+        help="training sequences by name (result_9048_1_frame.txt or its stem) or path; "
+        "default: all",
+    )
+    parser.add_argument(
+        "--stride", type=_positive_int, default=None, help="frames between window starts (1)"
+    )
+    parser.add_argument(
+        "--split",
+        choices=("train", "validation"),
+        default=None,
+        help="without --files: all 53 training files (train, the default) or the 8 held-out "
+        "validation files",
+    )
+
+
+def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--predictor`` (a registered name or ``package.module:Class``) and ``--checkpoint``."""
+    parser.add_argument(
+        "--predictor",
+        required=True,
+        help="registered predictor name (e.g. cv) or package.module:Class of your own",
+    )
+    parser.add_argument(
+        "--checkpoint", default=None, help="weights to load (default: the predictor's own)"
+    )
+
+
+def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
+    """Write ``data`` as JSON (NaN as null) through a temporary file and ``os.replace``."""
+    clean = {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}
+    write_text_atomic(path, json.dumps(clean, indent=2, allow_nan=False) + "\n")
+
+
+def format_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
+    """Table 1's columns, one line per named result (e.g. per predictor)."""
+    name_width = max(len("predictor"), *(len(name) for name in rows))
+    header = f"{'predictor':<{name_width}} {'windows':>8} " + " ".join(
+        f"{c:>7}" for c in TABLE_COLUMNS
+    )
+    lines = [header]
+    for name, result in rows.items():
+        values = " ".join(f"{result[c]:>7.4f}" for c in TABLE_COLUMNS)
+        lines.append(f"{name:<{name_width}} {result['windows']:>8d} {values}")
+    return "\n".join(lines)
+
+
+def format_counts(result: Mapping[str, Any]) -> str:
+    """The number of scored (object, frame) pairs behind each ADE and FDE."""
+    return "scored pairs: " + ", ".join(
+        f"{key.removeprefix('count_')} {result[key]}"
+        for key in sorted(result)
+        if key.startswith("count_")
+    )
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
+    add_predictor_arguments(parser)
+    add_data_arguments(parser)
+    parser.add_argument(
+        "--source", choices=SOURCES, default=SOURCES[0], help="where the scenes come from"
+    )
+    parser.add_argument(
+        "--max-windows",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="stop after N windows (a quick run, e.g. in CI)",
+    )
+    parser.add_argument(
+        "--fail-above",
+        type=_finite_float,
+        default=None,
+        metavar="WSADE",
+        help="exit with code 1 when WSADE is above this value (or cannot be computed)",
+    )
+    parser.add_argument(
+        "--json",
+        default=None,
+        metavar="OUT",
+        help="write the Table 1 columns and the counts to this JSON file",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from s2t_gym.evaluation import evaluate
+    from s2t_gym.predictors import make_predictor
+
+    predictor = make_predictor(args.predictor, args.checkpoint)
+    # Only the options given reach the source's config, so that a source without files or
+    # strides (a simulator) gets no ApolloScape defaults and rejects ApolloScape options.
+    given = {
+        "data_dir": args.data_dir,
+        "files": args.files,
+        "stride": args.stride,
+        "split": args.split,
+    }
+    options = {key: value for key, value in given.items() if value is not None}
+    metrics = evaluate(
+        predictor,
+        source=args.source,
+        max_windows=args.max_windows,
+        progress=not args.quiet,
+        batched=True,
+        **options,
+    )
+    result = metrics.result()
+    print(format_table({args.predictor: result}))
+    print(format_counts(result))
+    if args.json is not None:
+        write_json_atomic(args.json, {"predictor": args.predictor, **result})
+    if args.fail_above is not None:
+        wsade = result["WSADE"]
+        if not wsade <= args.fail_above:
+            print(
+                f"s2t-gym evaluate: WSADE {wsade:.4f} is above --fail-above {args.fail_above}",
+                file=sys.stderr,
+            )
+            return EXIT_GATE_FAILED
+    return EXIT_OK
+
+
+def add_export_arguments(parser: argparse.ArgumentParser) -> None:
+    add_predictor_arguments(parser)
+    parser.add_argument(
+        "--test-file",
+        default=None,
+        help="the official test histories (default: prediction_test/prediction_test.txt "
+        "under --data-dir)",
+    )
+    parser.add_argument(
+        "--data-dir", default=None, help="ApolloScape folder (default: $S2T_APOLLOSCAPE_DIR)"
+    )
+    parser.add_argument("--out", required=True, help="submission file to write")
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from s2t_gym.data import test_file
+    from s2t_gym.predictors import make_predictor
+    from s2t_gym.submission import write_submission
+
+    predictor = make_predictor(args.predictor, args.checkpoint)
+    source = args.test_file if args.test_file is not None else test_file(args.data_dir)
+    rows = write_submission(predictor, source, args.out)
+    print(f"wrote {rows} rows to {args.out}")
+    return EXIT_OK
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (with a pointer to ``--help``)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported to add its options."""
+    parser = _Parser(prog="s2t-gym", description="Trajectory prediction as a Gymnasium benchmark.")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, spec in COMMANDS.items():
+        sub = subparsers.add_parser(name, help=spec.help, description=spec.help)
+        if name == command:
+            getattr(importlib.import_module(spec.module), spec.add_arguments)(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``s2t-gym``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    command = command if command in COMMANDS else None
+    try:
+        parser = build_parser(command)
+    except ImportError as error:
+        print(f"s2t-gym {command}: error: not available here ({error})", file=sys.stderr)
+        return EXIT_USAGE
+    args = parser.parse_args(argv)
+    spec = COMMANDS[args.command]
+    try:
+        return getattr(importlib.import_module(spec.module), spec.run)(args)
+    except (ValueError, OSError) as error:
+        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        print(f"s2t-gym {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"s2t-gym {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

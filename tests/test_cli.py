@@ -1,0 +1,194 @@
+"""The ``s2t-gym`` command line on real data slices."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from s2t_gym.cli import main
+from s2t_gym.data import load_windows, select_files
+from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
+from s2t_gym.predictors import ConstantVelocity
+
+SLICE = "result_9048_1_frame.txt"
+
+
+def evaluate_args(data_dir: Path, *extra: str) -> list[str]:
+    return [
+        "evaluate", "--predictor", "cv", "--data-dir", str(data_dir), "--files", SLICE,
+        "--max-windows", "25", "--quiet", *extra,
+    ]  # fmt: skip
+
+
+def test_evaluate_prints_table_1_and_writes_json(
+    data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cv.json"
+    assert main(evaluate_args(data_dir, "--json", str(out))) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].split() == ["predictor", "windows", *TABLE_COLUMNS]
+    assert printed[1].split()[:2] == ["cv", "25"]
+    result = json.loads(out.read_text())
+    counts = [f"count_{k}{c}" for k in ("ADE", "FDE") for c in "vpb"]
+    assert set(result) == {"predictor", "windows", *TABLE_COLUMNS, *counts}
+    assert result["windows"] == 25 and result["predictor"] == "cv"
+    # The same numbers as scoring the first 25 windows of the file directly.
+    scenes = load_windows(select_files(data_dir, [SLICE]))[np.arange(25)]
+    metrics = DisplacementMetrics()
+    prediction = ConstantVelocity().predict(scenes.observation())
+    metrics.update(
+        prediction, scenes.future, scenes.future_mask, scenes.future_category, scenes.considered
+    )
+    for key, value in metrics.result().items():
+        assert result[key] == pytest.approx(value, rel=1e-9), key
+    printed_wsade = float(printed[1].split()[2])
+    assert printed_wsade == pytest.approx(result["WSADE"], abs=5e-5)
+    assert [p.name for p in tmp_path.iterdir()] == ["cv.json"]  # no temporary file left
+
+
+def test_fail_above_sets_the_exit_code(
+    data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "score.json"
+    assert main(evaluate_args(data_dir, "--json", str(out))) == 0
+    wsade = json.loads(out.read_text())["WSADE"]
+    assert main(evaluate_args(data_dir, "--fail-above", str(wsade + 0.01))) == 0
+    capsys.readouterr()
+    assert main(evaluate_args(data_dir, "--fail-above", str(wsade - 0.01))) == 1
+    assert "is above --fail-above" in capsys.readouterr().err
+
+
+def test_user_predictor_by_module_and_class(
+    data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "cli_user_predictor.py").write_text(
+        textwrap.dedent(
+            """
+            import numpy as np
+            from s2t_gym.predictors import Predictor
+
+            class StandStill(Predictor):
+                def predict_batch(self, history, history_mask, category):
+                    return np.repeat(history[:, :, -1:, :2], 6, axis=2)
+            """
+        )
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "still.json"
+    args = evaluate_args(data_dir, "--json", str(out))
+    args[args.index("cv")] = "cli_user_predictor:StandStill"
+    assert main(args) == 0
+    result = json.loads(out.read_text())
+    assert result["predictor"] == "cli_user_predictor:StandStill" and result["windows"] == 25
+    assert result["WSADE"] > 0
+
+
+BAD_ARGUMENTS = {
+    "unknown predictor": (["--predictor", "cvv"], "unknown predictor 'cvv'"),
+    "missing file": (["--files", "result_0000_0_frame.txt"], "no such training sequence"),
+    "bad stride": (["--stride", "0"], "--stride: expected a positive integer"),
+    "bad max windows": (["--max-windows", "many"], "--max-windows: expected a positive integer"),
+    "nan gate": (["--fail-above", "nan"], "--fail-above: expected a finite number"),
+    "bad data dir": (["--data-dir", "/nonexistent/apolloscape"], "not an ApolloScape folder"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_ARGUMENTS))
+def test_bad_arguments_give_one_line_and_exit_2(
+    data_dir: Path, case: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    extra, message = BAD_ARGUMENTS[case]
+    args = evaluate_args(data_dir)
+    for flag, value in zip(extra[::2], extra[1::2], strict=True):
+        if flag in args:
+            args[args.index(flag) + 1] = value
+        else:
+            args += [flag, value]
+    try:
+        code = main(args)
+    except SystemExit as error:  # argparse's own usage errors
+        code = error.code
+    assert code == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], captured.err
+
+
+def test_bad_data_file_is_one_line_from_the_console_script(tmp_path: Path) -> None:
+    broken = tmp_path / "prediction_test.txt"
+    broken.write_text("200 1 1 1.0 2.0 0 4 2 1.5 0.1\n201 1 9 1.0 2.0 0 4 2 1.5 0.1\n")
+    command = [sys.executable, "-m", "s2t_gym.cli", "export", "--predictor", "cv",
+               "--test-file", str(broken), "--out", str(tmp_path / "out.txt")]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    assert done.stderr.strip() == (
+        f"s2t-gym export: error: {broken}, line 2: field object_type: unknown type 9, "
+        "expected one of 1, 2, 3, 4, 5"
+    )
+    assert not (tmp_path / "out.txt").exists()
+
+
+def test_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as error:
+        main(["--help"])
+    assert error.value.code == 0
+    out = capsys.readouterr().out
+    assert "evaluate" in out and "export" in out
+
+
+def constant_velocity_in_global_coordinates(raw: np.ndarray, history: np.ndarray) -> dict:
+    """(frame, object) -> (type, x, y): CV written out plainly on the raw test rows."""
+    expected = {}
+    for frames in history:
+        rows = raw[np.isin(raw[:, 0], frames)]
+        for obj in np.unique(rows[rows[:, 0] == frames[-1], 1]):
+            track = rows[rows[:, 1] == obj]
+            track = track[np.argsort(track[:, 0])]
+            first, last = track[0], track[-1]
+            span = last[0] - first[0]
+            velocity = (last[3:5] - first[3:5]) / span if span else np.zeros(2)
+            for k in range(1, 7):
+                xy = last[3:5] + velocity * k
+                expected[(int(frames[-1]) + k, int(obj))] = (int(last[2]), *xy)
+    return expected
+
+
+def test_export_writes_the_leaderboard_format(data_dir: Path, tmp_path: Path) -> None:
+    test_path = data_dir / "prediction_test" / "prediction_test.txt"
+    out = tmp_path / "prediction_result.txt"
+    assert (
+        main(["export", "--predictor", "cv", "--data-dir", str(data_dir), "--out", str(out)]) == 0
+    )
+    lines = out.read_text().splitlines()
+    fields = [line.split() for line in lines]
+    assert {len(f) for f in fields} == {5}
+    rows = np.array(fields, np.float64)
+    assert (rows[:, :3] == np.round(rows[:, :3])).all()
+    assert all("." not in f[0] + f[1] + f[2] for f in fields[:100])
+    # Frames ascending, so every frame's rows form one block.
+    assert (np.diff(rows[:, 0]) >= 0).all()
+
+    raw = np.loadtxt(test_path, ndmin=2)
+    history = np.unique(raw[:, 0]).reshape(-1, 6)
+    assert len(history) == 415
+    expected_frames = (history[:, -1:] + np.arange(1, 7)).ravel()
+    np.testing.assert_array_equal(np.unique(rows[:, 0]), expected_frames)
+    expected = constant_velocity_in_global_coordinates(raw, history)
+    got = {(int(r[0]), int(r[1])): (int(r[2]), r[3], r[4]) for r in rows}
+    assert len(got) == len(rows) == len(expected)
+    assert got.keys() == expected.keys()
+    assert any(t == 5 for t, _, _ in got.values())  # type 5 objects are submitted too
+    for key, (kind, x, y) in expected.items():
+        assert got[key][0] == kind, key
+        # Millimetre output plus float32 centred coordinates.
+        assert abs(got[key][1] - x) < 2e-3 and abs(got[key][2] - y) < 2e-3, key
+    assert sorted(os.listdir(tmp_path)) == ["prediction_result.txt"]
