@@ -52,9 +52,6 @@ COMMANDS: dict[str, Command] = {
     ),
 }
 
-SOURCES = ("apolloscape",)
-"""Scene sources ``evaluate --source`` accepts, passed on to ``s2t_gym.evaluation``."""
-
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     """``--data-dir``, ``--files`` and ``--stride``: which ApolloScape windows to use."""
@@ -148,7 +145,19 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     add_predictor_arguments(parser)
     add_data_arguments(parser)
     parser.add_argument(
-        "--source", choices=SOURCES, default=SOURCES[0], help="where the scenes come from"
+        "--source",
+        default="apolloscape",
+        help="scene source: a registered name (apolloscape) or package.module:ConfigClass",
+    )
+    parser.add_argument(
+        "--episodes",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="for a simulator source: the number of episodes to generate (seeds --seed, +1, ...)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="first episode seed of a simulator source"
     )
     parser.add_argument(
         "--max-windows",
@@ -193,6 +202,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         max_windows=args.max_windows,
         progress=not args.quiet,
         batched=True,
+        episodes=args.episodes,
+        seed=args.seed,
         **options,
     )
     result = metrics.result()
@@ -231,8 +242,8 @@ def run_export(args: argparse.Namespace) -> int:
     from s2t_gym.submission import write_submission
 
     predictor = make_predictor(args.predictor, args.checkpoint)
-    source = args.test_file if args.test_file is not None else test_file(args.data_dir)
-    rows = write_submission(predictor, source, args.out)
+    path = args.test_file if args.test_file is not None else test_file(args.data_dir)
+    rows = write_submission(predictor, path, args.out)
     print(f"wrote {rows} rows to {args.out}")
     return EXIT_OK
 

@@ -96,6 +96,7 @@ BAD_ARGUMENTS = {
     "bad stride": (["--stride", "0"], "--stride: expected a positive integer"),
     "bad max windows": (["--max-windows", "many"], "--max-windows: expected a positive integer"),
     "nan gate": (["--fail-above", "nan"], "--fail-above: expected a finite number"),
+    "unknown source": (["--source", "apolloscap"], "Did you mean 'apolloscape'?"),
     "bad data dir": (["--data-dir", "/nonexistent/apolloscape"], "not an ApolloScape folder"),
 }
 
