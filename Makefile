@@ -1,0 +1,48 @@
+# Set-up and everyday commands. `make demo` and `make test` work on a fresh machine: each
+# creates .venv when it is missing and installs torch first (the local CPU wheel), then the
+# package with its dev tools.
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+# The ApolloScape folder: $S2T_APOLLOSCAPE_DIR, else the shared copy beside the repository.
+S2T_APOLLOSCAPE_DIR ?= $(abspath ../shared/data/apolloscape)
+export S2T_APOLLOSCAPE_DIR
+PREDICTOR ?= cv
+DEMO_ARGS ?= --predictor $(PREDICTOR) --split validation
+BENCH_PREDICTORS ?= cv
+SOURCES := s2t_gym tests benchmarks
+
+.PHONY: demo test test-all lint format bench install
+
+demo: $(VENV)/.installed
+	$(BIN)/s2t-gym evaluate $(DEMO_ARGS)
+
+test: $(VENV)/.installed
+	$(BIN)/python -m pytest
+
+test-all: $(VENV)/.installed
+	$(BIN)/python -m pytest -m ''
+
+lint: $(VENV)/.installed
+	$(BIN)/ruff check $(SOURCES)
+	$(BIN)/ruff format --check $(SOURCES)
+
+format: $(VENV)/.installed
+	$(BIN)/ruff format $(SOURCES)
+	$(BIN)/ruff check --fix $(SOURCES)
+
+bench: $(VENV)/.installed
+	$(BIN)/python benchmarks/accuracy.py --predictors $(BENCH_PREDICTORS)
+	$(BIN)/python benchmarks/data_speed.py
+
+install: $(VENV)/.installed
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+# Reinstalled when pyproject.toml changes; the stamp is written only after both installs pass.
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install torch==2.13.0
+	$(BIN)/python -m pip install -e '.[dev]'
+	touch $@
