@@ -95,8 +95,18 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
 
 def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
     """Write ``data`` as JSON (NaN as null) through a temporary file and ``os.replace``."""
-    clean = {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}
-    write_text_atomic(path, json.dumps(clean, indent=2, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN (a category without scored pairs) becomes null, at any depth."""
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, Mapping):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(item) for item in value]
+    return value
 
 
 def format_table(rows: Mapping[str, Mapping[str, Any]]) -> str:

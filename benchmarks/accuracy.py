@@ -1,0 +1,94 @@
+"""Table 1 on held-out training sequences: every requested predictor, one row each.
+
+    python benchmarks/accuracy.py [--predictors cv grip s2tnet] [--checkpoint NAME=PATH ...]
+                                  [--data-dir DIR] [--stride 1] [--json OUT]
+
+The held-out sequences are ``s2t_gym.data.splits.VALIDATION_FILES`` (whole files no
+predictor trains on). A predictor joins the table once it is registered and its weights load
+(shipped weights by default, or ``--checkpoint``); one that cannot be built is listed with the
+reason instead of a row, and the command then exits with code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from machine import machine
+
+from s2t_gym.cli import format_counts, format_table, write_json_atomic
+from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.evaluation import evaluate
+from s2t_gym.predictors import make_predictor
+
+DEFAULT_JSON = Path(__file__).parent / "results" / "accuracy.json"
+
+
+def _checkpoints(pairs: list[str]) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        name, sep, path = pair.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"accuracy.py: error: --checkpoint expects NAME=PATH, got {pair!r}")
+        out[name] = path
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--predictors", nargs="+", default=["cv"], metavar="NAME")
+    parser.add_argument("--checkpoint", nargs="*", default=[], metavar="NAME=PATH")
+    parser.add_argument("--data-dir", default=None, help="default: $S2T_APOLLOSCAPE_DIR")
+    parser.add_argument("--stride", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    args = parser.parse_args()
+    checkpoints = _checkpoints(args.checkpoint)
+
+    rows, seconds, unavailable = {}, {}, {}
+    for name in args.predictors:
+        try:
+            predictor = make_predictor(name, checkpoints.get(name))
+        except (ValueError, OSError) as error:
+            unavailable[name] = str(error).splitlines()[0]
+            continue
+        start = time.perf_counter()
+        metrics = evaluate(
+            predictor,
+            split="validation",
+            data_dir=args.data_dir,
+            stride=args.stride,
+            batched=True,
+            progress=False,
+        )
+        seconds[name] = time.perf_counter() - start
+        rows[name] = metrics.result()
+
+    print(f"Held-out sequences: {len(VALIDATION_FILES)} files, stride {args.stride}; {machine()}")
+    if rows:
+        print(format_table(rows))
+        for name, result in rows.items():
+            print(f"{name}: {format_counts(result)}; {seconds[name]:.1f} s")
+    for name, reason in unavailable.items():
+        print(f"{name}: not available ({reason})", file=sys.stderr)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(
+        args.json,
+        {
+            "split": "validation",
+            "files": list(VALIDATION_FILES),
+            "stride": args.stride,
+            "machine": machine(),
+            "results": {
+                name: {**result, "seconds": seconds[name], "checkpoint": checkpoints.get(name)}
+                for name, result in rows.items()
+            },
+            "unavailable": unavailable,
+        },
+    )
+    return 1 if unavailable else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
