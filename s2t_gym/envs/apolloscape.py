@@ -1,0 +1,136 @@
+"""The ApolloScape source: one episode walks one sequence file, window by window."""
+
+from __future__ import annotations
+
+import difflib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from s2t_gym.data.apolloscape import (
+    make_test_windows,
+    make_windows,
+    read_sequence,
+    resolve_data_dir,
+    select_files,
+    test_file,
+)
+from s2t_gym.data.scenes import CATEGORIES, WINDOW_STEPS, SceneBatch
+from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.envs.config import PredictionConfig, check_int
+
+SPLITS = ("train", "validation", "test")
+
+
+@dataclass(frozen=True)
+class ApolloScapeConfig(PredictionConfig):
+    """Options of ``s2t_gym/ApolloScape-v0`` (and the fields of ``PredictionConfig``)."""
+
+    data_dir: str | None = None
+    """Folder holding prediction_train/ and prediction_test/; None: $S2T_APOLLOSCAPE_DIR."""
+    files: tuple[str, ...] | None = None
+    """Sequence files to draw episodes from (names, stems or paths); None: the split's files."""
+    stride: int = 1
+    """Frames between the starts of consecutive windows of an episode."""
+    split: str = "train"
+    """'train' (all 53 files), 'validation' (the held-out VALIDATION_FILES) or 'test'."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        owner = type(self).__name__
+        check_int(owner, "stride", self.stride, 1)
+        if self.split not in SPLITS:
+            close = difflib.get_close_matches(str(self.split), SPLITS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(
+                f"{owner}.split: expected one of {', '.join(SPLITS)}, got {self.split!r}{hint}"
+            )
+        if self.data_dir is not None:
+            if not isinstance(self.data_dir, (str, os.PathLike)):
+                raise TypeError(f"{owner}.data_dir: expected a path or None, got {self.data_dir!r}")
+            object.__setattr__(self, "data_dir", os.fspath(self.data_dir))
+        if self.files is not None:
+            if isinstance(self.files, (str, os.PathLike)):
+                raise TypeError(
+                    f"{owner}.files: expected a list of file names, got the single value "
+                    f"{self.files!r}; write files=[{os.fspath(self.files)!r}]"
+                )
+            files = tuple(os.fspath(f) for f in self.files)
+            if not files:
+                raise ValueError(f"{owner}.files: got an empty list; pass None for all files")
+            if self.split == "test":
+                raise ValueError(
+                    f"{owner}.files: the test split is the one official test file; "
+                    f"drop files={list(files)} or choose split='train'"
+                )
+            object.__setattr__(self, "files", files)
+
+    def make_source(self) -> ApolloScapeSource:
+        return ApolloScapeSource(self)
+
+
+class ApolloScapeSource:
+    """Episodes of ApolloScape sequence files (``SceneSource``).
+
+    A training or validation episode is every window of one file, ``stride`` frames apart; a
+    test episode is every 6-frame history block of the official test file (no ground truth).
+    Files are read on first use and kept in memory.
+    """
+
+    name = "apolloscape"
+    categories = CATEGORIES
+
+    def __init__(self, config: ApolloScapeConfig) -> None:
+        self.config = config
+        folder = resolve_data_dir(config.data_dir)
+        if config.split == "test":
+            paths = [test_file(folder)]
+        else:
+            names = config.files
+            if names is None and config.split == "validation":
+                names = VALIDATION_FILES
+            paths = select_files(folder, names)
+        self.paths: tuple[Path, ...] = tuple(paths)
+        self._by_name = {p.name: p for p in self.paths} | {p.stem: p for p in self.paths}
+        self._by_name |= {str(p): p for p in self.paths}
+        self._windows: dict[Path, SceneBatch] = {}
+
+    def episodes(self) -> tuple[str, ...]:
+        """The file names, in the order given (sorted by name by default)."""
+        return tuple(p.name for p in self.paths)
+
+    def sample_episode(self, rng: np.random.Generator, episode: str | None = None) -> SceneBatch:
+        if episode is None:
+            path = self.paths[int(rng.integers(len(self.paths)))]
+        else:
+            path = self._lookup(episode)
+        if path not in self._windows:
+            self._windows[path] = self._load(path)
+        return self._windows[path]
+
+    def _lookup(self, episode: str) -> Path:
+        key = os.fspath(episode)
+        if key in self._by_name:
+            return self._by_name[key]
+        names = self.episodes()
+        close = difflib.get_close_matches(key, names, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(
+            f"episode {key!r} is not one of this env's {len(names)} files{hint} "
+            f"(e.g. {names[0]!r}; see env.unwrapped.source.episodes())"
+        )
+
+    def _load(self, path: Path) -> SceneBatch:
+        sequence = read_sequence(path)
+        if self.config.split == "test":
+            return make_test_windows(sequence)
+        windows = make_windows(sequence, self.config.stride)
+        if windows.batch_size == 0:
+            frames = int(sequence.frame_id.max() - sequence.frame_id.min() + 1)
+            raise ValueError(
+                f"{path}: spans {frames} frames, fewer than the {WINDOW_STEPS} of one window; "
+                "it has no episode to play"
+            )
+        return windows

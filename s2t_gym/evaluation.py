@@ -1,0 +1,201 @@
+"""Scoring a predictor through the prediction env, pooled over every window (Table 1).
+
+``evaluate`` plays every episode of the env's source (for ApolloScape: every file) and adds
+each window's prediction to one ``DisplacementMetrics``, so ADE/FDE are means over all scored
+(agent, frame) pairs of the run, not means of per-window scores.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Sequence as SequenceOf
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from s2t_gym.envs.config import PredictionConfig, check_int
+from s2t_gym.envs.prediction import PredictionEnv
+from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.predictors.base import Predictor, make_predictor
+
+logger = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int, "int | None"], None]
+"""Called after every window with (windows done, windows in the run or None if unknown)."""
+
+
+def evaluate(
+    predictor: Predictor | str,
+    env_or_config: gym.Env | PredictionConfig | Mapping[str, Any] | None = None,
+    *,
+    source: str = "apolloscape",
+    max_windows: int | None = None,
+    progress: bool | ProgressCallback = True,
+    batched: bool = False,
+    batch_size: int = 256,
+    episodes: SequenceOf[str] | int | None = None,
+    seed: int = 0,
+    **options: Any,
+) -> DisplacementMetrics:
+    """Score ``predictor`` on every window of an env's episodes with the official metric.
+
+    Args:
+        predictor: a ``Predictor``, or a registered name (``"cv"``) built with its defaults.
+        env_or_config: a prediction env (``gymnasium.make(...)`` or ``PredictionEnv``), or a
+            config / dict of options for ``PredictionEnv(source, config)``; None: defaults.
+        source: the source to build the env from when no env is given.
+        max_windows: stop after this many windows (in episode order); None: all.
+        progress: True for a tqdm bar on stderr, False for none, or a callback
+            ``(done, total)`` called after each window.
+        batched: predict a whole episode per ``predict`` call (``batch_size`` windows at a
+            time) instead of stepping the env; the same windows, inputs and metric order, so
+            the same numbers for any predictor whose output for a window does not depend on
+            the other windows of its batch.
+        batch_size: windows per ``predict`` call when ``batched``.
+        episodes: names of the source's episodes to play (default: all ``episodes()``, in
+            order); for a simulator, the number of episodes, seeded ``seed``, ``seed + 1``...
+        seed: first reset seed of a simulator's episodes.
+        **options: env options (``data_dir``, ``files``, ``stride``, ``split``, ...) on top of
+            ``env_or_config``; not allowed together with an env.
+
+    Returns:
+        The run's accumulator: ``.result()`` gives WSADE, ADEv, ... and counts.
+    """
+    if isinstance(predictor, str):
+        predictor = make_predictor(predictor)
+    if max_windows is not None:
+        check_int("evaluate", "max_windows", max_windows, 1)
+    check_int("evaluate", "batch_size", batch_size, 1)
+    owned = not isinstance(env_or_config, gym.Env)
+    if owned:
+        env: gym.Env = PredictionEnv(source, config=env_or_config, **options)
+    elif options:
+        raise ValueError(
+            f"evaluate: options {sorted(options)} cannot change an existing env; "
+            "pass a config instead of the env"
+        )
+    else:
+        env = env_or_config
+    base = env.unwrapped
+    if not isinstance(base, PredictionEnv):
+        raise TypeError(f"evaluate: expected a PredictionEnv, got {type(base).__name__}")
+    try:
+        plan = _episode_plan(base, episodes, seed)
+        total = _planned_windows(base, plan, max_windows)
+        metrics = DisplacementMetrics()
+        bar = tqdm(
+            total=total,
+            unit="window",
+            desc=f"evaluate {predictor.name or type(predictor).__name__}",
+            disable=progress is not True,
+        )
+        with bar:
+            done = 0
+            play = _play_batched if batched else _play_steps
+            for reset_kwargs in plan:
+                for _ in play(env, predictor, metrics, reset_kwargs, max_windows, batch_size, done):
+                    done += 1
+                    bar.update(1)
+                    if callable(progress):
+                        progress(done, total)
+                if max_windows is not None and done >= max_windows:
+                    break
+    finally:
+        if owned:
+            env.close()
+    logger.info("evaluated %d windows: %s", metrics.windows, metrics.result())
+    return metrics
+
+
+def _episode_plan(
+    base: PredictionEnv, episodes: SequenceOf[str] | int | None, seed: int
+) -> list[dict[str, Any]]:
+    """The ``reset`` keyword arguments of each episode to play."""
+    named = base.source.episodes()
+    if isinstance(episodes, int) and not isinstance(episodes, bool):
+        check_int("evaluate", "episodes", episodes, 1)
+        return [{"seed": seed + i} for i in range(episodes)]
+    if episodes is None:
+        if not named:
+            raise ValueError(
+                f"evaluate: source {base.source.name!r} has no named episodes; "
+                "pass episodes=<number of episodes to generate>"
+            )
+        episodes = named
+    if isinstance(episodes, str):
+        raise TypeError(f"evaluate: episodes must be a list of names, got {episodes!r}")
+    return [{"options": {"episode": name}} for name in episodes]
+
+
+def _planned_windows(
+    base: PredictionEnv, plan: list[dict[str, Any]], max_windows: int | None
+) -> int | None:
+    """Windows the run will score, when the source names its episodes (loads them once)."""
+    if any("seed" in kwargs for kwargs in plan):
+        return max_windows
+    rng = np.random.default_rng(0)  # unused by named episodes
+    total = sum(
+        base.source.sample_episode(rng, kwargs["options"]["episode"]).batch_size for kwargs in plan
+    )
+    return total if max_windows is None else min(total, max_windows)
+
+
+def _play_steps(
+    env: gym.Env,
+    predictor: Predictor,
+    metrics: DisplacementMetrics,
+    reset_kwargs: dict[str, Any],
+    max_windows: int | None,
+    batch_size: int,
+    done: int,
+) -> Iterator[None]:
+    """Step one episode through the env, scoring each window against its ground truth."""
+    observation, _ = env.reset(**reset_kwargs)
+    while max_windows is None or done < max_windows:
+        scene = env.unwrapped.current_scene
+        prediction = predictor.predict(observation)
+        metrics.update(
+            prediction[None],
+            scene.future,
+            scene.future_mask,
+            scene.future_category,
+            scene.considered,
+        )
+        observation, _, terminated, truncated, _ = env.step(prediction)
+        done += 1
+        yield
+        if terminated or truncated:
+            return
+
+
+def _play_batched(
+    env: gym.Env,
+    predictor: Predictor,
+    metrics: DisplacementMetrics,
+    reset_kwargs: dict[str, Any],
+    max_windows: int | None,
+    batch_size: int,
+    done: int,
+) -> Iterator[None]:
+    """Predict one episode's windows ``batch_size`` at a time; score them one by one."""
+    env.reset(**reset_kwargs)
+    windows = env.unwrapped.episode
+    count = (
+        windows.batch_size if max_windows is None else min(windows.batch_size, max_windows - done)
+    )
+    for start in range(0, count, batch_size):
+        chunk = windows[np.arange(start, min(start + batch_size, count))]
+        prediction = predictor.predict(chunk.observation())
+        for i in range(chunk.batch_size):
+            # One update per window, as the env path does, so that the float sums match.
+            metrics.update(
+                prediction[i : i + 1],
+                chunk.future[i : i + 1],
+                chunk.future_mask[i : i + 1],
+                chunk.future_category[i : i + 1],
+                chunk.considered[i : i + 1],
+            )
+            yield

@@ -1,0 +1,98 @@
+"""evaluate(): pooled over every window through the env, equal to the metric computed directly."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import s2t_gym
+from s2t_gym.data import load_windows, select_files
+from s2t_gym.evaluation import evaluate
+from s2t_gym.metrics import DisplacementMetrics
+
+FILES = ["result_9048_1_frame.txt", "result_9049_4_frame.txt", "result_9050_2_frame.txt"]
+
+
+def direct_metrics(data_dir, files, stride=1, limit=None) -> DisplacementMetrics:
+    windows = load_windows(select_files(data_dir, files), stride)
+    if limit is not None:
+        windows = windows[np.arange(limit)]
+    metrics = DisplacementMetrics()
+    prediction = s2t_gym.make_predictor("cv").predict(windows.observation())
+    metrics.update(
+        prediction,
+        windows.future,
+        windows.future_mask,
+        windows.future_category,
+        windows.considered,
+    )
+    return metrics
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_cv_through_the_env_equals_the_metric_on_load_windows(data_dir, batched):
+    metrics = evaluate(
+        "cv", data_dir=data_dir, files=FILES, stride=2, progress=False, batched=batched
+    )
+    expected = direct_metrics(data_dir, FILES, stride=2).result()
+    result = metrics.result()
+    assert result["windows"] == expected["windows"] == 13 + 31 + 41
+    assert result.keys() == expected.keys()
+    for key, value in expected.items():
+        assert result[key] == pytest.approx(value, rel=1e-12), key
+    assert np.isfinite(result["WSADE"]) and result["count_ADEp"] > 0
+
+
+def test_the_batched_path_gives_identical_numbers(data_dir):
+    stepped = evaluate("cv", data_dir=data_dir, files=FILES, progress=False)
+    batched = evaluate(
+        "cv", data_dir=data_dir, files=FILES, progress=False, batched=True, batch_size=7
+    )
+    assert stepped.result() == batched.result()
+    assert stepped.ade_sum == batched.ade_sum and stepped.fde_sum == batched.fde_sum
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_max_windows_scores_the_first_windows_in_file_order(data_dir, batched):
+    calls = []
+    metrics = evaluate(
+        "cv",
+        data_dir=data_dir,
+        files=FILES,
+        max_windows=30,
+        batched=batched,
+        progress=lambda done, total: calls.append((done, total)),
+    )
+    assert calls == [(i, 30) for i in range(1, 31)]
+    expected = direct_metrics(data_dir, FILES, limit=30).result()
+    assert metrics.result() == pytest.approx(expected, rel=1e-12)
+
+
+def test_an_env_can_be_given_and_is_left_open(data_dir):
+    env = gym.make("s2t_gym/ApolloScape-v0", data_dir=data_dir, files=FILES[1:], stride=4)
+    metrics = evaluate(s2t_gym.make_predictor("cv"), env, progress=False)
+    assert metrics.result() == pytest.approx(
+        direct_metrics(data_dir, FILES[1:], stride=4).result(), rel=1e-12
+    )
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"options \['stride'\] cannot change an existing env"):
+        evaluate("cv", env, stride=2)
+
+
+def test_generated_episodes_follow_the_reset_seeds(data_dir):
+    env = s2t_gym.PredictionEnv(data_dir=data_dir, files=FILES, stride=3)
+    lengths = [env.reset(seed=seed)[1]["num_windows"] for seed in (4, 5, 6)]
+    metrics = evaluate("cv", env, episodes=3, seed=4, progress=False)
+    assert metrics.windows == sum(lengths)
+
+
+def test_bad_arguments_raise(data_dir):
+    with pytest.raises(ValueError, match="max_windows: expected an int >= 1, got 0"):
+        evaluate("cv", data_dir=data_dir, max_windows=0)
+    with pytest.raises(ValueError, match="unknown predictor 'cvv'"):
+        evaluate("cvv", data_dir=data_dir)
+    with pytest.raises(ValueError, match="did you mean 'stride'"):
+        evaluate("cv", data_dir=data_dir, strides=2)
+    with pytest.raises(TypeError, match="episodes must be a list of names"):
+        evaluate("cv", data_dir=data_dir, episodes=FILES[0])
