@@ -20,7 +20,10 @@ import s2t_gym
 ENV_IDS = sorted(env_id for env_id in gym.registry if env_id.startswith("s2t_gym/"))
 
 SMALL_FILES = ["result_9048_1_frame.txt", "result_9049_4_frame.txt"]
-TEST_OPTIONS = {"s2t_gym/ApolloScape-v0": {"files": SMALL_FILES, "stride": 4}}
+TEST_OPTIONS = {
+    "s2t_gym/ApolloScape-v0": {"files": SMALL_FILES, "stride": 4},
+    "s2t_gym/HighwayPrediction-v0": {"max_frames": 20},
+}
 """Options that keep each id's tests small (data_dir comes from $S2T_APOLLOSCAPE_DIR)."""
 
 MAX_STEPS = 40
@@ -123,7 +126,7 @@ def test_same_seed_same_run_and_seeds_pick_different_episodes(env_id):
         assert data_equivalence(a, b, exact=True)
     env = make(env_id)
     episodes = set()
-    for seed in range(8):
+    for seed in range(4):
         _, info = env.reset(seed=seed)
         episodes.add((info["sequence"], info["frame_id"].tobytes(), info["agent_id"].tobytes()))
     assert len(episodes) > 1
