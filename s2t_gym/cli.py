@@ -50,6 +50,12 @@ COMMANDS: dict[str, Command] = {
         "run_export",
         "write an ApolloScape leaderboard submission for the official test file",
     ),
+    "record": Command(
+        "s2t_gym.record",
+        "add_record_arguments",
+        "run_record",
+        "simulate highway-env traffic and write ApolloScape-format sequence files",
+    ),
 }
 
 

@@ -1,0 +1,95 @@
+"""``s2t-gym record``: highway-env traffic to ApolloScape-format sequence files.
+
+Episode ``k`` is simulated from ``reset(seed=--seed + k)`` and written to
+``--out/<scenario>_seed<seed + k>.txt``; the same options write byte-identical files.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from s2t_gym.data.highway import (
+    DEFAULT_SIMULATION_FREQUENCY,
+    EGO_POLICIES,
+    SCENARIOS,
+    check_scenario,
+    highway_config,
+    record_episodes,
+    write_sequence,
+)
+from s2t_gym.data.scenes import WINDOW_STEPS
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def add_record_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenario",
+        default="highway-fast-v0",
+        help=f"highway-env id ({', '.join(SCENARIOS)}, ...); default highway-fast-v0",
+    )
+    parser.add_argument(
+        "--episodes", type=_positive_int, default=10, help="episodes to record (10)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the first episode, then +1, +2, ... (0)"
+    )
+    parser.add_argument("--out", required=True, help="folder for the sequence files")
+    parser.add_argument(
+        "--max-frames",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help=f"stop an episode after N frames (at least {WINDOW_STEPS} for one window)",
+    )
+    parser.add_argument(
+        "--ego-policy",
+        choices=EGO_POLICIES,
+        default="headway",
+        help="how the ego drives: headway (slow down under a 1.5 s gap) or idle",
+    )
+    parser.add_argument(
+        "--simulation-frequency",
+        type=int,
+        default=DEFAULT_SIMULATION_FREQUENCY,
+        metavar="HZ",
+        help=f"highway-env integration rate, a multiple of 2 ({DEFAULT_SIMULATION_FREQUENCY})",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    check_scenario(args.scenario)
+    highway_config(args.simulation_frequency)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    episodes = record_episodes(
+        args.scenario,
+        args.episodes,
+        args.seed,
+        max_frames=args.max_frames,
+        ego_policy=args.ego_policy,
+        simulation_frequency=args.simulation_frequency,
+    )
+    frames = rows = 0
+    for sequence in tqdm(episodes, total=args.episodes, unit="episode", disable=args.quiet):
+        write_sequence(sequence, out / f"{sequence.name}.txt")
+        frames += int(sequence.frame_id.max()) + 1
+        rows += sequence.num_rows
+    print(
+        f"wrote {args.episodes} episodes of {args.scenario} ({frames} frames, {rows} rows) to {out}"
+    )
+    return 0
