@@ -9,6 +9,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 import s2t_gym
 from s2t_gym.data import make_windows, read_sequence, select_files
@@ -217,12 +218,16 @@ def test_a_custom_source_plugs_in(data_dir):
             windows = make_windows(read_sequence(select_files(data_dir, [SPARSE])[0]))
             half = windows.batch_size // 2
             self.parts = {"first": windows[np.arange(half)], "second": windows[half:]}
+            self.closed = 0
 
         def episodes(self):
             return tuple(self.parts)
 
         def sample_episode(self, rng, episode=None):
             return self.parts[episode or self.episodes()[int(rng.integers(2))]]
+
+        def close(self):
+            self.closed += 1
 
     env = PredictionEnv(HalvesSource(), max_agents=8)
     assert isinstance(env.source, s2t_gym.SceneSource)
@@ -231,4 +236,6 @@ def test_a_custom_source_plugs_in(data_dir):
     assert info["source"] == "halves"
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        gym.utils.env_checker.check_env(env, skip_render_check=True)
+        check_env(env, skip_render_check=True)
+    env.close()
+    assert env.source.closed == 1

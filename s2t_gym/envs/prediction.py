@@ -250,6 +250,13 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise ResetNeeded("call reset() before render(): there is no scene to draw")
         return render_scene(scene, prediction, title=self.source.name)
 
+    def close(self) -> None:
+        """Release the source's resources (e.g. a simulator), if it has a ``close()``."""
+        close = getattr(self.source, "close", None)
+        if callable(close):
+            close()
+        super().close()
+
     def _prepare(self, windows: SceneBatch) -> SceneBatch:
         """Pad an episode to ``max_agents`` slots and check it fits the observation space."""
         name = windows.source[0] if windows.batch_size else self.source.name

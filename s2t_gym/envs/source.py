@@ -5,7 +5,8 @@ frames each) that the env steps through one window per step. A file-backed sourc
 episodes (``episodes()`` lists them, ``sample_episode(rng, name)`` loads one); a simulator
 generates them (``episodes()`` is empty and ``sample_episode(rng)`` draws a new one from
 ``rng``). Every draw must depend only on ``rng`` so that ``env.reset(seed=...)`` is
-deterministic.
+deterministic. A source holding resources (a simulator) may add a ``close()`` method;
+``env.close()`` calls it.
 """
 
 from __future__ import annotations
