@@ -194,6 +194,22 @@ def test_malformed_line_names_file_line_and_field(tmp_path: Path, case: str) -> 
     assert message in text
 
 
+@pytest.mark.parametrize("newline", ["\n", "\r\n"])
+def test_line_numbers_without_blank_lines(tmp_path: Path, newline: str) -> None:
+    path = tmp_path / "no_blank_lines.txt"
+    lines = [GOOD_LINE, "11 7 1 1.6 2.6 0 4 2 1.5 0.25", "12 7 1 1.7 inf 0 4 2 1.5 0.25"]
+    path.write_bytes(newline.join(lines).encode())  # and no newline at the end
+    with pytest.raises(DataFormatError, match=f"{path}, line 3: field y: inf is not finite"):
+        read_sequence(path)
+
+
+def test_every_line_short_is_a_column_count_error(tmp_path: Path) -> None:
+    path = tmp_path / "nine_columns.txt"
+    path.write_text("10 7 1 1.5 2.5 0.0 4.0 2.0 1.5\n11 7 1 1.5 2.5 0.0 4.0 2.0 1.5\n")
+    with pytest.raises(DataFormatError, match=f"{path}, line 1: expected 10 fields"):
+        read_sequence(path)
+
+
 @pytest.mark.parametrize("content", ["", "\n  \n"])
 def test_empty_file(tmp_path: Path, content: str) -> None:
     path = tmp_path / "empty.txt"

@@ -130,6 +130,10 @@ def parse_sequence_text(text: str, name: str) -> Sequence:
         table = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, ndmin=2)
     except ValueError:
         table = None
+    lines_in_text = text.count("\n") + (not text.endswith("\n"))
+    if table is not None and table.shape == (lines_in_text, len(COLUMNS)):
+        # No blank line: row i is line i + 1 (the common case, without a loop over lines).
+        return _sequence_from_table(name, table, np.arange(1, len(table) + 1))
     lines = text.splitlines()
     numbers = np.array([i for i, line in enumerate(lines, 1) if line.strip()], np.int64)
     if table is None or table.shape != (numbers.size, len(COLUMNS)):
@@ -290,7 +294,8 @@ def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> S
         offset[fallback] = (position[fallback, :, :HISTORY_STEPS] * seen[..., None]).sum(
             axis=(1, 2)
         ) / seen.sum(axis=(1, 2))[:, None]
-    local = position - offset[:, None, None, :]
+    local = position  # centred in place: the global positions are not needed any more
+    local -= offset[:, None, None, :]
 
     history = np.zeros(history_mask.shape + (NUM_FEATURES,), np.float32)
     h = slice(0, HISTORY_STEPS)
@@ -304,7 +309,7 @@ def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> S
     types = np.where(present, sequence.object_type[safe], 0)
     last_seen = HISTORY_STEPS - 1 - np.argmax(history_mask[:, :, ::-1], axis=2)
     category = np.take_along_axis(types[:, :, :HISTORY_STEPS], last_seen[..., None], axis=2)[..., 0]
-    future = np.where(future_mask[..., None], local[:, :, HISTORY_STEPS:], 0.0).astype(np.float32)
+    future = np.multiply(local[:, :, HISTORY_STEPS:], future_mask[..., None], dtype=np.float32)
     return SceneBatch(
         history=history,
         history_mask=history_mask,

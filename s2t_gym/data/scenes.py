@@ -175,7 +175,11 @@ class SceneBatch:
             first = getattr(batches[0], f.name)
             per_agent = f.name not in _PER_SCENE_FIELDS
             shape = (total, width, *first.shape[2:]) if per_agent else (total, *first.shape[1:])
-            out = np.full(shape, -1 if f.name == "agent_id" else 0, dtype=first.dtype)
+            # np.zeros gets pages the OS zeroed already: only the copy below writes memory.
+            if f.name == "agent_id":
+                out = np.full(shape, -1, dtype=first.dtype)
+            else:
+                out = np.zeros(shape, dtype=first.dtype)
             start = 0
             for b in batches:
                 value = getattr(b, f.name)
