@@ -94,9 +94,15 @@ def evaluate(
         )
         with bar:
             done = 0
-            play = _play_batched if batched else _play_steps
             for reset_kwargs in plan:
-                for _ in play(env, predictor, metrics, reset_kwargs, max_windows, batch_size, done):
+                remaining = None if max_windows is None else max_windows - done
+                if batched:
+                    windows = _play_batched(
+                        env, predictor, metrics, reset_kwargs, remaining, batch_size
+                    )
+                else:
+                    windows = _play_steps(env, predictor, metrics, reset_kwargs, remaining)
+                for _ in windows:
                     done += 1
                     bar.update(1)
                     if callable(progress):
@@ -106,6 +112,15 @@ def evaluate(
     finally:
         if owned:
             env.close()
+    missing = [name for name, count in metrics.ade_count.items() if count == 0]
+    if missing:
+        logger.warning(
+            "no scored pairs of categories %s in %d windows of source %r: their ADE/FDE, WSADE "
+            "and WSFDE are NaN",
+            ", ".join(missing),
+            metrics.windows,
+            base.source.name,
+        )
     logger.info("evaluated %d windows: %s", metrics.windows, metrics.result())
     return metrics
 
@@ -148,13 +163,12 @@ def _play_steps(
     predictor: Predictor,
     metrics: DisplacementMetrics,
     reset_kwargs: dict[str, Any],
-    max_windows: int | None,
-    batch_size: int,
-    done: int,
+    limit: int | None,
 ) -> Iterator[None]:
-    """Step one episode through the env, scoring each window against its ground truth."""
+    """Step one episode (at most ``limit`` windows) through the env, scoring each window."""
     observation, _ = env.reset(**reset_kwargs)
-    while max_windows is None or done < max_windows:
+    done = 0
+    while limit is None or done < limit:
         scene = env.unwrapped.current_scene
         prediction = predictor.predict(observation)
         metrics.update(
@@ -176,16 +190,13 @@ def _play_batched(
     predictor: Predictor,
     metrics: DisplacementMetrics,
     reset_kwargs: dict[str, Any],
-    max_windows: int | None,
+    limit: int | None,
     batch_size: int,
-    done: int,
 ) -> Iterator[None]:
-    """Predict one episode's windows ``batch_size`` at a time; score them one by one."""
+    """Predict one episode (at most ``limit`` windows) ``batch_size`` windows at a time."""
     env.reset(**reset_kwargs)
     windows = env.unwrapped.episode
-    count = (
-        windows.batch_size if max_windows is None else min(windows.batch_size, max_windows - done)
-    )
+    count = windows.batch_size if limit is None else min(windows.batch_size, limit)
     for start in range(0, count, batch_size):
         chunk = windows[np.arange(start, min(start + batch_size, count))]
         prediction = predictor.predict(chunk.observation())

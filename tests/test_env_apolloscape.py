@@ -239,3 +239,13 @@ def test_a_custom_source_plugs_in(data_dir):
         check_env(env, skip_render_check=True)
     env.close()
     assert env.source.closed == 1
+
+
+def test_the_reward_renormalises_over_the_categories_of_the_window(env):
+    observation, _ = env.reset(options={"episode": SPARSE})
+    _, reward, _, _, info = env.step(s2t_gym.make_predictor("cv").predict(observation))
+    # The first window of this file has vehicles and pedestrians but no cyclist.
+    assert info["ADEb"] is None and info["FDEb"] is None and info["count_ADEb"] == 0
+    assert info["count_ADEv"] == 4 and info["count_ADEp"] == 7
+    expected = (0.20 * info["ADEv"] + 0.58 * info["ADEp"]) / (0.20 + 0.58)
+    assert reward == pytest.approx(-expected, rel=1e-12)

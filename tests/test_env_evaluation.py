@@ -96,3 +96,10 @@ def test_bad_arguments_raise(data_dir):
         evaluate("cv", data_dir=data_dir, strides=2)
     with pytest.raises(TypeError, match="episodes must be a list of names"):
         evaluate("cv", data_dir=data_dir, episodes=FILES[0])
+
+
+def test_a_run_missing_a_category_warns_that_wsade_is_nan(data_dir, caplog):
+    with caplog.at_level("WARNING", logger="s2t_gym.evaluation"):
+        metrics = evaluate("cv", data_dir=data_dir, files=FILES[1:2], max_windows=1, progress=False)
+    assert np.isnan(metrics.result()["WSADE"]) and metrics.ade_count["b"] == 0
+    assert "no scored pairs of categories b in 1 windows" in caplog.text
