@@ -118,9 +118,13 @@ def test_a_window_with_more_agents_than_slots_is_an_error(data_dir):
         r"max_agents=20; make the env with max_agents=36",
     ):
         env.reset(seed=0)
-    small = gym.make("s2t_gym/ApolloScape-v0", data_dir=data_dir, files=[SPARSE], max_agents=7)
-    observation, _ = small.reset(seed=0)
+    small = PredictionEnv(data_dir=data_dir, files=[SPARSE, CROWDED], max_agents=7)
+    observation, _ = small.reset(options={"episode": SPARSE})
     assert observation["history"].shape == (7, 6, 6)
+    with pytest.raises(ValueError, match="more than max_agents=7"):
+        small.reset(options={"episode": CROWDED})
+    with pytest.raises(gym.error.ResetNeeded):  # the failed reset left no stale episode
+        small.step(np.zeros((7, 6, 2), np.float32))
 
 
 def test_positions_beyond_the_limit_are_an_error(data_dir):

@@ -204,10 +204,10 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         for key in options:
             if key not in RESET_OPTIONS:
                 raise ValueError(unknown_option_message("reset(options=...)", key, RESET_OPTIONS))
+        # A reset that fails (e.g. a crowded window) leaves no half-replaced episode behind.
+        self._episode, self._index, self._scored = None, 0, None
         windows = self.source.sample_episode(self.np_random, options.get("episode"))
         self._episode = self._prepare(windows)
-        self._index = 0
-        self._scored = None
         return self._observation(0), self._window_info(0)
 
     def step(
