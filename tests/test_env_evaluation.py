@@ -44,6 +44,20 @@ def test_cv_through_the_env_equals_the_metric_on_load_windows(data_dir, batched)
     assert np.isfinite(result["WSADE"]) and result["count_ADEp"] > 0
 
 
+def test_window_by_window_the_numbers_are_identical_to_the_direct_metric(data_dir):
+    windows = load_windows(select_files(data_dir, FILES))
+    prediction = s2t_gym.make_predictor("cv").predict(windows.observation())
+    direct = DisplacementMetrics()
+    for i in range(windows.batch_size):
+        one = windows[i]
+        direct.update(
+            prediction[i : i + 1], one.future, one.future_mask, one.future_category, one.considered
+        )
+    assert evaluate("cv", data_dir=data_dir, files=FILES, progress=False).result() == (
+        direct.result()
+    )
+
+
 def test_the_batched_path_gives_identical_numbers(data_dir):
     stepped = evaluate("cv", data_dir=data_dir, files=FILES, progress=False)
     batched = evaluate(
