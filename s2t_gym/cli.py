@@ -176,6 +176,16 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=int, default=0, help="first episode seed of a simulator source"
     )
     parser.add_argument(
+        "--scenario", default=None, help="for --source highway: the highway-env scenario id"
+    )
+    parser.add_argument(
+        "--max-frames",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="for --source highway: frames simulated per episode",
+    )
+    parser.add_argument(
         "--max-windows",
         type=_positive_int,
         default=None,
@@ -210,6 +220,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         "files": args.files,
         "stride": args.stride,
         "split": args.split,
+        "scenario": args.scenario,
+        "max_frames": args.max_frames,
     }
     options = {key: value for key, value in given.items() if value is not None}
     metrics = evaluate(

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from s2t_gym.cli import main
+from s2t_gym.cli import main, write_json_atomic
 from s2t_gym.data import load_windows, select_files
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity
@@ -193,3 +193,18 @@ def test_export_writes_the_leaderboard_format(data_dir: Path, tmp_path: Path) ->
         # Millimetre output plus float32 centred coordinates.
         assert abs(got[key][1] - x) < 2e-3 and abs(got[key][2] - y) < 2e-3, key
     assert sorted(os.listdir(tmp_path)) == ["prediction_result.txt"]
+
+
+def test_results_are_written_atomically_with_the_usual_mode(tmp_path: Path) -> None:
+    out = tmp_path / "scores.json"
+    out.write_text("old")
+    previous = os.umask(0o022)
+    try:
+        write_json_atomic(out, {"WSADE": float("nan"), "nested": {"ADEv": 1.5}})
+    finally:
+        os.umask(previous)
+    assert json.loads(out.read_text()) == {"WSADE": None, "nested": {"ADEv": 1.5}}
+    assert out.stat().st_mode & 0o777 == 0o644
+    assert [p.name for p in tmp_path.iterdir()] == ["scores.json"]
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        write_json_atomic(tmp_path / "missing" / "scores.json", {})
