@@ -76,7 +76,7 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
         "default: all",
     )
     parser.add_argument(
-        "--stride", type=_positive_int, default=None, help="frames between window starts (1)"
+        "--stride", type=positive_int, default=None, help="frames between window starts (1)"
     )
     parser.add_argument(
         "--split",
@@ -137,7 +137,8 @@ def format_counts(result: Mapping[str, Any]) -> str:
     )
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
     try:
         value = int(text)
     except ValueError:
@@ -147,7 +148,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _finite_float(text: str) -> float:
+def finite_float(text: str) -> float:
+    """argparse type: a finite number."""
     try:
         value = float(text)
     except ValueError:
@@ -167,7 +169,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--episodes",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="for a simulator source: the number of episodes to generate (seeds --seed, +1, ...)",
@@ -180,21 +182,21 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--max-frames",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="for --source highway: frames simulated per episode",
     )
     parser.add_argument(
         "--max-windows",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="stop after N windows (a quick run, e.g. in CI)",
     )
     parser.add_argument(
         "--fail-above",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="WSADE",
         help="exit with code 1 when WSADE is above this value (or cannot be computed)",
