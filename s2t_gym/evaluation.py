@@ -53,7 +53,8 @@ def evaluate(
         batched: predict a whole episode per ``predict`` call (``batch_size`` windows at a
             time) instead of stepping the env; the same windows, inputs and metric order, so
             the same numbers for any predictor whose output for a window does not depend on
-            the other windows of its batch.
+            the other windows of its batch. It reads the episode from the env after
+            ``reset``, so wrappers' ``step`` (e.g. a ``TimeLimit``) do not apply.
         batch_size: windows per ``predict`` call when ``batched``.
         episodes: names of the source's episodes to play (default: all ``episodes()``, in
             order); for a simulator, the number of episodes, seeded ``seed``, ``seed + 1``...
