@@ -1,0 +1,335 @@
+"""Forecasts of the surrounding traffic as observation features for RL driving agents.
+
+``PredictiveFeatureWrapper`` wraps a highway-env driving env (the agent drives as usual):
+every step it records all vehicles at 2 Hz, runs a predictor once over the whole scene and
+adds the predicted next 3 s of the K nearest vehicles, in the ego frame, to the observation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+from gymnasium.utils import RecordConstructorArgs
+
+from s2t_gym.data.highway import (
+    POLICY_FREQUENCY,
+    SimulatorClock,
+    VehicleTracker,
+    restore_simulator_defaults,
+    vehicle_state,
+)
+from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
+from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.predictors.base import Predictor, make_predictor
+
+OBSERVATION_KEY = "observation"
+FUTURE_KEY = "predicted_future"
+MASK_KEY = "predicted_mask"
+PREDICTION_COLOUR = (220, 30, 200)
+
+
+def _check_positive(name: str, value: object, integer: bool = False) -> None:
+    kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+    number = isinstance(value, kinds) and not isinstance(value, bool)
+    if not number or not math.isfinite(value) or value <= 0:  # type: ignore[arg-type]
+        kind = "integer" if integer else "number"
+        raise ValueError(f"{name}: expected a positive finite {kind}, got {value!r}")
+
+
+class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
+    """Adds predicted futures of the nearest vehicles to a highway-env observation.
+
+    ## Observation Space
+
+    A flat ``Dict`` of finite float32 ``Box``es, each 2-D. ``K`` is ``num_vehicles``; ``D``
+    is ``max_distance`` (m); ``u`` is the unit of positions: ``D`` metres when ``normalize``
+    (the default), else 1 m.
+
+    | key              | shape    | content                                                  |
+    |------------------|----------|----------------------------------------------------------|
+    | observation      | as env's | the wrapped env's observation, infinite bounds replaced  |
+    |                  |          | by +-``observation_bound`` and values clipped to them    |
+    | predicted_future | (K, 12)  | x0 y0 x1 y1 .. x5 y5: each vehicle's predicted position  |
+    |                  |          | 0.5, 1.0, .. 3.0 s ahead, in the ego frame now (origin   |
+    |                  |          | the ego, x along its heading, y 90 degrees from x toward |
+    |                  |          | highway-env's +y), in units of ``u``, clipped to +-2 D   |
+    | predicted_mask   | (K, 1)   | 1 for a real vehicle, 0 for an empty row (zeros)         |
+
+    Rows are the K nearest other vehicles within ``D`` of the ego, nearest first.
+
+    ## How it predicts
+
+    Each step (one 0.5 s frame; checked on the simulator's own clock, see
+    ``s2t_gym.data.highway``) the wrapper records every vehicle on the road with a stable
+    id. The scene of the last 6 frames, centred on the ego, goes to the predictor in one
+    batched call over all vehicles (the ego included, as context); a vehicle seen for fewer
+    than 6 frames has a partial history mask, as in ApolloScape.
+
+    ## Online scoring
+
+    With ``score_online`` each step's predictions wait in a buffer until their 6 future
+    frames have happened; then ``info`` gets ``prediction_ADE`` and ``prediction_FDE`` (m,
+    over the other vehicles still on the road; ``nan`` without any) of the predictions
+    made 3 s earlier, and ``prediction_episode_ADE`` / ``prediction_episode_FDE`` pooled
+    over the episode so far. Predictions whose future is cut off by the episode's end are
+    not scored. ``info["predicted_vehicle_id"]`` (K,) names each row's vehicle (-1 empty).
+
+    ## Arguments
+
+    * ``env``: a highway-env env (``gymnasium.make("highway-fast-v0", config=...)``) with
+      ``policy_frequency`` 2 and a ``simulation_frequency`` that is a multiple of 2;
+      ``s2t_gym.data.highway.make_highway_env(scenario)`` makes one.
+    * ``predictor``: a registered predictor name (``"cv"``, ``"s2tnet"``, ...) or a
+      ``Predictor``; ``checkpoint``: its weights when given by name.
+    * ``num_vehicles=5``, ``max_distance=100.0``, ``normalize=True``,
+      ``score_online=True``, ``observation_bound=1.0`` (highway-env's Kinematics
+      observation is normalised and clipped to [-1, 1]).
+
+    ``render()`` with ``render_mode="rgb_array"`` draws the predicted futures of the K
+    vehicles onto highway-env's frame.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        predictor: str | Predictor = "cv",
+        *,
+        checkpoint: str | None = None,
+        num_vehicles: int = 5,
+        max_distance: float = 100.0,
+        normalize: bool = True,
+        score_online: bool = True,
+        observation_bound: float = 1.0,
+    ) -> None:
+        RecordConstructorArgs.__init__(
+            self,
+            predictor=predictor,
+            checkpoint=checkpoint,
+            num_vehicles=num_vehicles,
+            max_distance=max_distance,
+            normalize=normalize,
+            score_online=score_online,
+            observation_bound=observation_bound,
+        )
+        gym.Wrapper.__init__(self, env)
+        _check_highway_env(env)
+        _check_positive("num_vehicles", num_vehicles, integer=True)
+        _check_positive("max_distance", max_distance)
+        _check_positive("observation_bound", observation_bound)
+        if isinstance(predictor, str):
+            predictor = make_predictor(predictor, checkpoint)
+        elif not isinstance(predictor, Predictor):
+            raise TypeError(
+                f"predictor: expected a registered name or a Predictor, got {predictor!r}"
+            )
+        self.predictor = predictor
+        self.num_vehicles = int(num_vehicles)
+        self.max_distance = float(max_distance)
+        self.unit = self.max_distance if normalize else 1.0
+        self.score_online = bool(score_online)
+
+        inner = env.observation_space
+        if not isinstance(inner, spaces.Box):
+            raise TypeError(
+                f"env.observation_space: expected a Box (e.g. highway-env's Kinematics), got "
+                f"{inner}"
+            )
+        bound = float(observation_bound)
+        self._inner_low = np.where(np.isfinite(inner.low), inner.low, -bound).astype(np.float32)
+        self._inner_high = np.where(np.isfinite(inner.high), inner.high, bound).astype(np.float32)
+        self._inner_shape = inner.shape if len(inner.shape) >= 2 else (1, int(np.prod(inner.shape)))
+        limit = 2.0 * self.max_distance / self.unit
+        self.observation_space = spaces.Dict(
+            {
+                OBSERVATION_KEY: spaces.Box(
+                    self._inner_low.reshape(self._inner_shape),
+                    self._inner_high.reshape(self._inner_shape),
+                    dtype=np.float32,
+                ),
+                FUTURE_KEY: spaces.Box(
+                    -limit, limit, (self.num_vehicles, 2 * FUTURE_STEPS), np.float32
+                ),
+                MASK_KEY: spaces.Box(0.0, 1.0, (self.num_vehicles, 1), np.float32),
+            }
+        )
+        self._clock = SimulatorClock()
+        self._tracker = VehicleTracker()
+        self._frames: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=HISTORY_STEPS)
+        self._pending: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        self._frame = -1
+        self._episode_metrics = DisplacementMetrics()
+        self._drawn: np.ndarray | None = None
+        self._row_ids = np.full(self.num_vehicles, -1, np.int64)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        restore_simulator_defaults()
+        observation, info = self.env.reset(seed=seed, options=options)
+        self._clock = SimulatorClock()
+        self._clock.attach(self.env.unwrapped.road)
+        self._tracker.reset()
+        self._frames.clear()
+        self._pending.clear()
+        self._frame = -1
+        self._episode_metrics = DisplacementMetrics()
+        return self._augment(observation, info)
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._frame < 0:
+            raise ResetNeeded("call reset() before step()")
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        self._clock.attach(self.env.unwrapped.road)
+        self._clock.check_frame()
+        observation, info = self._augment(observation, info)
+        return observation, reward, terminated, truncated, info
+
+    def _augment(
+        self, observation: np.ndarray, info: dict[str, Any]
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        base = self.env.unwrapped
+        vehicles = list(base.road.vehicles)
+        ids = self._tracker.ids(vehicles)
+        state, category = vehicle_state(vehicles)
+        self._frame += 1
+        self._frames.append((ids, state, category))
+        ego = next(i for i, v in enumerate(vehicles) if v is base.vehicle)
+        offset = state[ego, :2].copy()
+        heading = state[ego, 4]
+
+        history, mask = self._history(ids, offset)  # (M, 6, 6), (M, 6)
+        local = self.predictor.predict(
+            {"history": history[None], "history_mask": mask[None], "category": category[None]}
+        )[0]  # (M, 6, 2), centred on the ego
+        if self.score_online:
+            others = np.arange(len(ids)) != ego
+            self._pending.append((self._frame, ids[others], local[others] + offset))
+            info = info | self._score_due()
+
+        cos, sin = math.cos(heading), math.sin(heading)
+        rotation = np.array([[cos, -sin], [sin, cos]], np.float32)  # columns: ego x, ego y
+        ego_future = local @ rotation  # (M, 6, 2) in the ego frame
+        distance = np.linalg.norm(state[:, :2] - offset, axis=1)
+        distance[ego] = np.inf
+        nearest = np.argsort(distance, kind="stable")[: self.num_vehicles]
+        nearest = nearest[distance[nearest] <= self.max_distance]
+        k = nearest.size
+        future = np.zeros((self.num_vehicles, 2 * FUTURE_STEPS), np.float32)
+        limit = self.observation_space[FUTURE_KEY].high[0, 0]
+        future[:k] = np.clip(ego_future[nearest].reshape(k, -1) / self.unit, -limit, limit)
+        row_mask = np.zeros((self.num_vehicles, 1), np.float32)
+        row_mask[:k] = 1.0
+        self._row_ids = np.full(self.num_vehicles, -1, np.int64)
+        self._row_ids[:k] = ids[nearest]
+        # Current positions then predicted ones, global: (k, 7, 2), for render().
+        self._drawn = np.concatenate(
+            [state[nearest, None, :2], local[nearest].astype(np.float64) + offset], axis=1
+        )
+        inner = np.asarray(observation, np.float32).reshape(self._inner_shape)
+        features = {
+            OBSERVATION_KEY: np.clip(
+                inner,
+                self.observation_space[OBSERVATION_KEY].low,
+                self.observation_space[OBSERVATION_KEY].high,
+            ),
+            FUTURE_KEY: future,
+            MASK_KEY: row_mask,
+        }
+        return features, info | {"predicted_vehicle_id": self._row_ids.copy()}
+
+    def _history(self, ids: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 6, 6) float32 features and (M, 6) bool mask of the current vehicles."""
+        history = np.zeros((ids.size, HISTORY_STEPS, NUM_FEATURES), np.float32)
+        mask = np.zeros((ids.size, HISTORY_STEPS), bool)
+        first = HISTORY_STEPS - len(self._frames)
+        for t, (frame_ids, state, category) in enumerate(self._frames, start=first):
+            row, found = _lookup(frame_ids, ids)
+            history[found, t, :2] = state[row[found], :2] - offset
+            history[found, t, 2:5] = state[row[found], 2:5]
+            history[found, t, 5] = category[row[found]]
+            mask[found, t] = True
+        return history, mask
+
+    def _score_due(self) -> dict[str, float]:
+        """Scores of the predictions whose 6 future frames are now all recorded."""
+        if not self._pending or self._pending[0][0] + FUTURE_STEPS > self._frame:
+            return {}
+        _, ids, prediction = self._pending.popleft()  # (M,), (M, 6, 2) global
+        truth = np.zeros(prediction.shape, np.float64)
+        present = np.zeros(prediction.shape[:2], bool)
+        classes = np.zeros(prediction.shape[:2], np.int64)
+        for t, (frame_ids, state, category) in enumerate(self._frames):
+            row, found = _lookup(frame_ids, ids)
+            truth[found, t] = state[row[found], :2]
+            present[found, t] = True
+            classes[found, t] = category[row[found]]
+        # Positions are global here; subtract one shared point to keep float32 sums exact.
+        centre = prediction[:, -1].mean(axis=0) if len(ids) else np.zeros(2)
+        window = DisplacementMetrics()
+        window.update(
+            (prediction - centre)[None],
+            (truth - centre)[None],
+            present[None],
+            classes[None],
+            np.ones((1, len(ids)), bool),
+        )
+        self._episode_metrics.merge(window)
+        now, total = window.result(), self._episode_metrics.result()
+        return {
+            "prediction_ADE": now["ADEv"],
+            "prediction_FDE": now["FDEv"],
+            "prediction_episode_ADE": total["ADEv"],
+            "prediction_episode_FDE": total["FDEv"],
+        }
+
+    def render(self) -> Any:
+        """highway-env's frame with the predicted futures drawn on it (``rgb_array``)."""
+        frame = self.env.render()
+        viewer = getattr(self.env.unwrapped, "viewer", None)
+        if self.render_mode != "rgb_array" or viewer is None or self._drawn is None:
+            return frame
+        import pygame
+
+        surface = viewer.sim_surface
+        for path in self._drawn:
+            points = [surface.pos2pix(float(x), float(y)) for x, y in path]
+            pygame.draw.lines(surface, PREDICTION_COLOUR, False, points, 2)
+            for point in points[1:]:
+                pygame.draw.circle(surface, PREDICTION_COLOUR, point, 3)
+        return viewer.get_image()
+
+
+def _lookup(frame_ids: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row of each of ``ids`` in a frame's ``frame_ids`` and whether it is there."""
+    order = np.argsort(frame_ids)
+    position = np.searchsorted(frame_ids[order], ids).clip(0, max(frame_ids.size - 1, 0))
+    row = order[position] if frame_ids.size else np.zeros(ids.size, np.int64)
+    found = frame_ids[row] == ids if frame_ids.size else np.zeros(ids.size, bool)
+    return row, found
+
+
+def _check_highway_env(env: gym.Env) -> None:
+    """Raise unless ``env`` is a highway-env env whose steps are 0.5 s frames."""
+    from highway_env.envs.common.abstract import AbstractEnv
+
+    base = env.unwrapped
+    if not isinstance(base, AbstractEnv):
+        raise TypeError(
+            f"env: expected a highway-env env (e.g. gymnasium.make('highway-fast-v0')), got "
+            f"{type(base).__name__}"
+        )
+    policy = base.config.get("policy_frequency")
+    simulation = base.config.get("simulation_frequency")
+    if policy != POLICY_FREQUENCY or not isinstance(simulation, int) or simulation % policy:
+        raise ValueError(
+            f"env: one step must be one 0.5 s frame: expected policy_frequency "
+            f"{POLICY_FREQUENCY} and a simulation_frequency multiple of it, got "
+            f"{policy} and {simulation}; make it with s2t_gym.data.highway.make_highway_env"
+            f"(scenario) or config={{'policy_frequency': 2, 'simulation_frequency': 10}}"
+        )

@@ -1,0 +1,213 @@
+"""PredictiveFeatureWrapper on real highway-env traffic, with Gymnasium's and SB3's checkers."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+from gymnasium.utils.env_checker import check_env as gymnasium_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from s2t_gym.data.apolloscape import make_windows
+from s2t_gym.data.highway import make_highway_env, record_episode
+from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS
+from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.predictors import make_predictor
+from s2t_gym.wrappers import PREDICTION_COLOUR, PredictiveFeatureWrapper
+
+IDLE = 1
+EGO_ID = 1  # highway-env puts the ego first on the road, so it gets the first id
+
+ALLOWED = {
+    # A wrapper is what is being checked, so it cannot be the unwrapped env.
+    "is different from the unwrapped version": "the wrapper itself is checked",
+    # The issue asks for 2-D arrays; SB3's MultiInputPolicy flattens each key.
+    "has an unconventional shape": "2-D (vehicles, features) arrays by design",
+}
+
+
+def wrapped(**options) -> PredictiveFeatureWrapper:
+    render_mode = options.pop("render_mode", None)
+    return PredictiveFeatureWrapper(
+        make_highway_env("highway-fast-v0", render_mode=render_mode), **options
+    )
+
+
+def test_both_checkers_pass() -> None:
+    env = wrapped()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gymnasium_check_env(env)
+        sb3_check_env(env)
+    unexpected = [
+        str(w.message) for w in caught if not any(text in str(w.message) for text in ALLOWED)
+    ]
+    assert unexpected == []
+
+
+def test_spaces_are_finite_2d_float32_and_hold_every_observation() -> None:
+    env = wrapped(num_vehicles=4)
+    for key, space in env.observation_space.spaces.items():
+        assert space.dtype == np.float32 and len(space.shape) == 2, key
+        assert np.isfinite(space.low).all() and np.isfinite(space.high).all(), key
+    assert env.observation_space["predicted_future"].shape == (4, 2 * FUTURE_STEPS)
+    observation, info = env.reset(seed=1)
+    for _ in range(20):
+        assert env.observation_space.contains(observation)
+        rows = observation["predicted_mask"][:, 0] == 1
+        assert np.array_equal(rows, info["predicted_vehicle_id"] >= 0)
+        assert np.all(observation["predicted_future"][~rows] == 0)
+        observation, _, terminated, truncated, info = env.step(IDLE)
+        if terminated or truncated:
+            break
+
+
+def test_features_are_cv_futures_in_the_ego_frame() -> None:
+    # The same seed and ego actions give the same traffic as a recording with the idle ego.
+    sequence = record_episode("highway-fast-v0", seed=2, ego_policy="idle", max_frames=9)
+    env = wrapped(num_vehicles=3, normalize=False)
+    env.reset(seed=2)
+    for _ in range(8):
+        observation, *_, info = env.step(IDLE)
+    now = 8
+
+    def position(object_id: int, frame: int) -> np.ndarray:
+        rows = (sequence.object_id == object_id) & (sequence.frame_id == frame)
+        return sequence.position[rows][0]
+
+    ego = position(EGO_ID, now)
+    ego_heading = sequence.heading[(sequence.object_id == EGO_ID) & (sequence.frame_id == now)][0]
+    ahead = np.array([np.cos(ego_heading), np.sin(ego_heading)])
+    left = np.array([-np.sin(ego_heading), np.cos(ego_heading)])
+    vehicle_ids = info["predicted_vehicle_id"]
+    assert (vehicle_ids >= 0).sum() == 3
+    distances = [np.linalg.norm(position(i, now) - ego) for i in vehicle_ids]
+    assert distances == sorted(distances)
+    for row, object_id in enumerate(vehicle_ids):
+        first = position(object_id, now - HISTORY_STEPS + 1)
+        last = position(object_id, now)
+        velocity = (last - first) / (HISTORY_STEPS - 1)
+        future = last + velocity * np.arange(1, FUTURE_STEPS + 1)[:, None] - ego
+        expected = np.stack([future @ ahead, future @ left], axis=1).reshape(-1)
+        np.testing.assert_allclose(observation["predicted_future"][row], expected, atol=2e-3)
+
+
+def test_online_scores_are_the_metric_of_the_window_three_seconds_back() -> None:
+    sequence = record_episode("highway-fast-v0", seed=4, ego_policy="idle", max_frames=12)
+    window = make_windows(sequence)[0]  # history frames 0..5, future 6..11
+    cv = make_predictor("cv").predict(window.observation())
+    scored = window.considered & (window.agent_id != EGO_ID)
+    expected = DisplacementMetrics()
+    expected.update(cv, window.future, window.future_mask, window.future_category, scored)
+    env = wrapped()
+    env.reset(seed=4)
+    infos = [env.step(IDLE)[-1] for _ in range(11)]
+    # Predictions of frames 0..4 are scored at steps 6..10; frame 5's (the window's) at 11.
+    assert all("prediction_ADE" not in info for info in infos[:5])
+    assert all("prediction_ADE" in info for info in infos[5:])
+    last = infos[-1]
+    assert last["prediction_ADE"] == pytest.approx(expected.result()["ADEv"], abs=1e-3)
+    assert last["prediction_FDE"] == pytest.approx(expected.result()["FDEv"], abs=1e-3)
+    # Early predictions see short histories (one frame: standing still), so they are worse.
+    assert infos[5]["prediction_ADE"] > last["prediction_ADE"]
+    assert last["prediction_episode_ADE"] < infos[5]["prediction_ADE"]
+
+
+def test_without_online_scoring_info_has_no_scores() -> None:
+    env = wrapped(score_online=False)
+    env.reset(seed=0)
+    infos = [env.step(IDLE)[-1] for _ in range(8)]
+    assert not any("prediction_ADE" in info for info in infos)
+
+
+def test_rgb_array_frame_shows_the_predictions() -> None:
+    env = wrapped(render_mode="rgb_array")
+    bare = make_highway_env("highway-fast-v0", render_mode="rgb_array")
+    env.reset(seed=3)
+    bare.reset(seed=3)
+    for _ in range(6):
+        env.step(IDLE)
+        bare.step(IDLE)
+    frame, plain = env.render(), bare.render()
+    assert frame.shape == plain.shape and frame.dtype == np.uint8
+    assert frame.std() > 5, "blank frame"
+    marked = np.all(frame == PREDICTION_COLOUR, axis=-1)
+    assert marked.sum() > 50 and not np.all(plain == PREDICTION_COLOUR, axis=-1).any()
+    assert np.array_equal(frame[~marked], plain[~marked])
+
+
+def test_identical_in_another_process() -> None:
+    code = (
+        "import hashlib\n"
+        "from s2t_gym.data.highway import make_highway_env\n"
+        "from s2t_gym.wrappers import PredictiveFeatureWrapper\n"
+        "env = PredictiveFeatureWrapper(make_highway_env('highway-fast-v0'))\n"
+        "digest = hashlib.sha256()\n"
+        "observation, _ = env.reset(seed=9)\n"
+        "for _ in range(10):\n"
+        "    digest.update(observation['predicted_future'].tobytes())\n"
+        "    observation, *_ = env.step(3)\n"
+        "print(digest.hexdigest())\n"
+    )
+    other = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "PYTHONHASHSEED": "7"},
+    ).stdout.strip()
+    env = wrapped()
+    digest = hashlib.sha256()
+    observation, _ = env.reset(seed=9)
+    for _ in range(10):
+        digest.update(observation["predicted_future"].tobytes())
+        observation, *_ = env.step(3)
+    assert other == digest.hexdigest()
+
+
+def test_spec_rebuilds_the_wrapped_env() -> None:
+    env = wrapped(num_vehicles=3, max_distance=60.0)
+    rebuilt = gym.make(env.spec)
+    assert isinstance(rebuilt, PredictiveFeatureWrapper)
+    assert rebuilt.observation_space == env.observation_space
+
+
+def test_misuse_is_a_clear_error() -> None:
+    with pytest.raises(TypeError, match="expected a highway-env env"):
+        PredictiveFeatureWrapper(gym.make("CartPole-v1"))
+    with pytest.raises(ValueError, match="got 1 and 5; make it with"):
+        PredictiveFeatureWrapper(gym.make("highway-fast-v0"))
+    with pytest.raises(ValueError, match="num_vehicles: expected a positive finite integer"):
+        wrapped(num_vehicles=0)
+    with pytest.raises(ValueError, match="max_distance: expected a positive finite number"):
+        wrapped(max_distance=float("inf"))
+    with pytest.raises(ValueError, match="unknown predictor 'cvv'.*Did you mean 'cv'"):
+        wrapped(predictor="cvv")
+    with pytest.raises(ResetNeeded):
+        wrapped().step(IDLE)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_ppo_trains_through_the_wrapper() -> None:
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    env = wrapped()
+    model = PPO("MultiInputPolicy", env, n_steps=128, batch_size=64, n_epochs=2, seed=0)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(total_timesteps=256)
+    assert model.num_timesteps >= 256
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True)
+    )
+    observation, _ = env.reset(seed=0)
+    action, _ = model.predict(observation, deterministic=True)
+    assert env.action_space.contains(int(action))
