@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from s2t_gym.atomic import write_text_atomic
-from s2t_gym.metrics import TABLE_COLUMNS
+from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
 
 EXIT_OK, EXIT_GATE_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -199,7 +199,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         type=finite_float,
         default=None,
         metavar="WSADE",
-        help="exit with code 1 when WSADE is above this value (or cannot be computed)",
+        help="exit with code 1 when WSADE is above this value (weights renormalised over the "
+        "categories present when one has no scored pair; a run that scores nothing fails)",
     )
     parser.add_argument(
         "--json",
@@ -242,13 +243,31 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.json is not None:
         write_json_atomic(args.json, {"predictor": args.predictor, **result})
     if args.fail_above is not None:
-        wsade = result["WSADE"]
-        if not wsade <= args.fail_above:
-            print(
-                f"s2t-gym evaluate: WSADE {wsade:.4f} is above --fail-above {args.fail_above}",
-                file=sys.stderr,
-            )
-            return EXIT_GATE_FAILED
+        return _gate(metrics, args.fail_above)
+    return EXIT_OK
+
+
+def _gate(metrics: DisplacementMetrics, threshold: float) -> int:
+    """``--fail-above``: WSADE against the threshold, over the categories the run scored.
+
+    With every category present this is WSADE itself; a source without pedestrians or
+    cyclists (a highway simulator) is judged on the weights renormalised over the rest.
+    A run that scored nothing fails.
+    """
+    present = [name for name, count in metrics.ade_count.items() if count]
+    if not present:
+        print(
+            "s2t-gym evaluate: no scored (object, frame) pair, --fail-above fails", file=sys.stderr
+        )
+        return EXIT_GATE_FAILED
+    score = metrics.weighted_error()
+    label = "WSADE" if len(present) == len(metrics.ade_count) else f"WSADE over {'/'.join(present)}"
+    if score > threshold:
+        print(
+            f"s2t-gym evaluate: {label} {score:.4f} is above --fail-above {threshold}",
+            file=sys.stderr,
+        )
+        return EXIT_GATE_FAILED
     return EXIT_OK
 
 

@@ -208,3 +208,28 @@ def test_results_are_written_atomically_with_the_usual_mode(tmp_path: Path) -> N
     assert [p.name for p in tmp_path.iterdir()] == ["scores.json"]
     with pytest.raises(FileNotFoundError, match="does not exist"):
         write_json_atomic(tmp_path / "missing" / "scores.json", {})
+
+
+def test_fail_above_on_a_source_without_pedestrians_or_cyclists(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "highway.json"
+    args = ["evaluate", "--predictor", "cv", "--source", "highway", "--episodes", "1",
+            "--max-frames", "20", "--quiet", "--json", str(out)]  # fmt: skip
+    assert main([*args, "--fail-above", "1000"]) == 0
+    result = json.loads(out.read_text())
+    assert result["WSADE"] is None and result["count_ADEp"] == 0 and result["count_ADEv"] > 0
+    capsys.readouterr()
+    # Judged on the vehicles alone: WSADE renormalised over the categories present is ADEv.
+    assert main([*args, "--fail-above", str(result["ADEv"] - 1e-6)]) == 1
+    assert f"WSADE over v {result['ADEv']:.4f} is above" in capsys.readouterr().err
+
+
+def test_apolloscape_options_are_rejected_by_another_source(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    args = ["evaluate", "--predictor", "cv", "--source", "highway", "--episodes", "1",
+            "--data-dir", "/somewhere"]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown option 'data_dir'" in err[0]
