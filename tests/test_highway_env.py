@@ -144,3 +144,16 @@ def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:
     assert main(["record", "--out", str(tmp_path / "file"), "--episodes", "1"]) == 2
     assert "not a folder" in capsys.readouterr().err
     assert json.dumps(os.listdir(tmp_path)) == '["file"]'
+
+
+def test_evaluate_command_on_highway_writes_the_library_numbers(tmp_path, capsys) -> None:
+    out = tmp_path / "highway.json"
+    args = ["evaluate", "--source", "highway", "--scenario", "merge-v0", "--episodes", "2"]
+    assert main([*args, "--seed", "100", "--predictor", "cv", "--quiet", "--json", str(out)]) == 0
+    assert "ADEv" in capsys.readouterr().out
+    written = json.loads(out.read_text())
+    expected = evaluate(
+        "cv", source="highway", scenario="merge-v0", episodes=2, seed=100, progress=False
+    ).result()
+    assert written["ADEv"] == pytest.approx(expected["ADEv"]) and written["ADEp"] is None
+    assert written["windows"] == expected["windows"] > 0
