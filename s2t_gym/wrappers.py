@@ -93,6 +93,21 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
 
     ``render()`` with ``render_mode="rgb_array"`` draws the predicted futures of the K
     vehicles onto highway-env's frame.
+
+    ## Example
+
+    >>> from s2t_gym.data.highway import make_highway_env
+    >>> env = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0"), "cv", num_vehicles=3)
+    >>> observation, info = env.reset(seed=0)
+    >>> sorted(observation), observation["predicted_future"].shape, info["predicted_vehicle_id"]
+    (['observation', 'predicted_future', 'predicted_mask'], (3, 12), array([2, 3, 4]))
+    >>> for _ in range(12):
+    ...     observation, reward, terminated, truncated, info = env.step(1)  # IDLE
+    >>> round(info["prediction_ADE"], 2), round(info["prediction_episode_ADE"], 2)
+    (1.75, 7.32)
+
+    The episode's score so far is worse than the last window's: the first predictions saw a
+    single frame of history, so constant velocity had them stand still.
     """
 
     def __init__(

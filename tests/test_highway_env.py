@@ -157,3 +157,11 @@ def test_evaluate_command_on_highway_writes_the_library_numbers(tmp_path, capsys
     ).result()
     assert written["ADEv"] == pytest.approx(expected["ADEv"]) and written["ADEp"] is None
     assert written["windows"] == expected["windows"] > 0
+
+
+def test_docstring_example_runs() -> None:
+    import doctest
+
+    import s2t_gym.envs.highway
+
+    assert doctest.testmod(s2t_gym.envs.highway, raise_on_error=True).attempted > 0

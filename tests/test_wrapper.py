@@ -211,3 +211,11 @@ def test_ppo_trains_through_the_wrapper() -> None:
     observation, _ = env.reset(seed=0)
     action, _ = model.predict(observation, deterministic=True)
     assert env.action_space.contains(int(action))
+
+
+def test_docstring_example_runs() -> None:
+    import doctest
+
+    import s2t_gym.wrappers
+
+    assert doctest.testmod(s2t_gym.wrappers, raise_on_error=True).attempted > 0

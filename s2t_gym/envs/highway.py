@@ -6,6 +6,17 @@ highway-env scenario recorded at 2 Hz by ``s2t_gym.data.highway``. Its scenes ho
 vehicles (categories 1 and 2), so only ADEv/FDEv are reported (``info["ADEp"]`` and
 ``info["ADEb"]`` are ``None``) and the reward is minus the window's ADEv: the official
 weights renormalised over the categories present.
+
+>>> import gymnasium as gym
+>>> import s2t_gym
+>>> env = gym.make("s2t_gym/HighwayPrediction-v0", scenario="merge-v0", max_frames=16)
+>>> observation, info = env.reset(seed=0)
+>>> info["sequence"], info["num_windows"], observation["history"].shape
+('merge-v0_seed1826701615', 5, (128, 6, 6))
+>>> cv = s2t_gym.make_predictor("cv")
+>>> observation, reward, terminated, truncated, info = env.step(cv.predict(observation))
+>>> round(reward, 3), round(info["ADEv"], 3), info["ADEp"], info["count_ADEv"]
+(-6.654, 6.654, None, 30)
 """
 
 from __future__ import annotations
