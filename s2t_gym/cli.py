@@ -56,6 +56,12 @@ COMMANDS: dict[str, Command] = {
         "run_record",
         "simulate highway-env traffic and write ApolloScape-format sequence files",
     ),
+    "train": Command(
+        "s2t_gym.training",
+        "add_train_arguments",
+        "run_train",
+        "train a learned predictor on ApolloScape windows (resumable; runs under torchrun)",
+    ),
 }
 
 

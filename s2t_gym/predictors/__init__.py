@@ -8,8 +8,10 @@ from s2t_gym.predictors.base import (
     registered_predictors,
 )
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
+from s2t_gym.predictors.s2tnet import S2TNetPredictor
 
 register_predictor("cv", ConstantVelocity)
+register_predictor("s2tnet", S2TNetPredictor)
 
 __all__ = [
     "ConstantVelocity",

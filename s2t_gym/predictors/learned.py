@@ -1,0 +1,187 @@
+"""Predictors backed by a torch model: checkpoints, shipped weights, test-time rotations.
+
+A learned predictor names a model class and its config dataclass. The model maps::
+
+    history       (B, N, 6, 6) float32  x, y, length, width, heading, category
+    history_mask  (B, N, 6)    bool
+    category      (B, N)       int64
+    ->            (B, N, 6, 2) float32  future x, y in the same (centred) frame
+
+A checkpoint is a dict ``{"predictor": name, "config": asdict(config), "model": state_dict,
+...}``; training adds its optimizer, step and RNG states so a run can resume. Shipped
+weights live in ``s2t_gym/predictors/weights/<name>_apolloscape.pt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from s2t_gym.data.scenes import HEADING, X, Y
+from s2t_gym.predictors.base import Predictor
+
+WEIGHTS_DIR = Path(__file__).with_name("weights")
+
+
+def rotate_xy(xy: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rotate (..., 2) points about the origin by ``angle`` (broadcast to ``xy[..., 0]``)."""
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
+
+
+def rotate_history(history: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rotate (B, N, T, 6) history features by a per-scene (B,) angle, heading included.
+
+    Positions turn about the scene centre (the origin of the centred frame), so every
+    velocity derived from them turns by the same angle. Padding stays zero at its positions
+    but its heading moves: models must ignore unobserved entries anyway.
+    """
+    out = history.clone()
+    out[..., [X, Y]] = rotate_xy(history[..., [X, Y]], angle[:, None, None])
+    out[..., HEADING] = history[..., HEADING] + angle[:, None, None]
+    return out
+
+
+def save_checkpoint(path: str | os.PathLike[str], checkpoint: dict[str, Any]) -> None:
+    """Write a checkpoint atomically: a temporary file in the same folder, then a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(checkpoint, temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def config_from_dict(config_class: type, values: dict[str, Any]) -> Any:
+    """Build a config dataclass from a dict; an unknown key is an error naming valid keys."""
+    names = {f.name for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(
+            f"{config_class.__name__}: unknown field(s) {unknown}; valid: {sorted(names)}"
+        )
+    return config_class(**values)
+
+
+class LearnedPredictor(Predictor):
+    """A ``Predictor`` around a torch ``nn.Module`` built from a config dataclass.
+
+    Subclasses set ``name``, ``model_class`` and ``config_class``. ``test_rotations`` > 1
+    averages predictions over that many evenly spaced rotations of the scene, turned back.
+    """
+
+    model_class: ClassVar[type[nn.Module]]
+    config_class: ClassVar[type]
+    default_test_rotations: ClassVar[int] = 1
+    max_batch: ClassVar[int] = 256
+
+    def __init__(
+        self,
+        config: Any = None,
+        model: nn.Module | None = None,
+        test_rotations: int | None = None,
+    ) -> None:
+        self.config = config if config is not None else self.config_class()
+        self.model = model if model is not None else self.model_class(self.config)
+        self.model.eval()
+        rotations = self.default_test_rotations if test_rotations is None else test_rotations
+        if rotations < 1:
+            raise ValueError(f"test_rotations must be at least 1, got {rotations}")
+        self.test_rotations = rotations
+
+    @torch.inference_mode()
+    def predict_tensors(
+        self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
+    ) -> torch.Tensor:
+        """Torch-level prediction (B, N, 6, 2), averaged over the test-time rotations."""
+        total = torch.zeros(*history.shape[:2], 6, 2)
+        for k in range(self.test_rotations):
+            angle = torch.full((history.shape[0],), 2 * math.pi * k / self.test_rotations)
+            turned = rotate_history(history, angle) if k else history
+            prediction = self.model(turned, history_mask, category)  # (B, N, 6, 2)
+            total += rotate_xy(prediction, -angle[:, None, None]) if k else prediction
+        return total / self.test_rotations
+
+    def predict_batch(
+        self, history: np.ndarray, history_mask: np.ndarray, category: np.ndarray
+    ) -> np.ndarray:
+        b, n = history.shape[:2]
+        # Trailing padding slots never change real predictions: drop them to save time.
+        used = history_mask.any(axis=2)
+        width = int(np.flatnonzero(used.any(axis=0)).max()) + 1 if used.any() else 1
+        out = np.zeros((b, n, 6, 2), np.float32)
+        for start in range(0, b, self.max_batch):
+            stop = min(start + self.max_batch, b)
+            prediction = self.predict_tensors(
+                torch.from_numpy(np.ascontiguousarray(history[start:stop, :width])),
+                torch.from_numpy(np.ascontiguousarray(history_mask[start:stop, :width])),
+                torch.from_numpy(np.ascontiguousarray(category[start:stop, :width])),
+            )
+            out[start:stop, :width] = prediction.numpy()
+        return out
+
+    def checkpoint(self, **extra: Any) -> dict[str, Any]:
+        """The checkpoint dict of this predictor (``extra`` entries are added to it)."""
+        return {
+            "predictor": self.name,
+            "config": dataclasses.asdict(self.config),
+            "model": self.model.state_dict(),
+            "test_rotations": self.test_rotations,
+            **extra,
+        }
+
+    def save(self, path: str | os.PathLike[str], **extra: Any) -> None:
+        """Save the weights and config atomically to ``path``."""
+        save_checkpoint(path, self.checkpoint(**extra))
+
+    @classmethod
+    def shipped_weights(cls) -> Path:
+        """Where the package keeps this predictor's trained ApolloScape weights."""
+        return WEIGHTS_DIR / f"{cls.name}_apolloscape.pt"
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: dict[str, Any], source: str = "checkpoint") -> Any:
+        """Build the predictor from a checkpoint dict (as written by ``save`` or training)."""
+        if not isinstance(checkpoint, dict) or "model" not in checkpoint:
+            raise ValueError(f"{source}: not a {cls.name} checkpoint (no 'model' entry)")
+        found = checkpoint.get("predictor")
+        if found != cls.name:
+            raise ValueError(f"{source}: checkpoint of predictor {found!r}, expected {cls.name!r}")
+        config = config_from_dict(cls.config_class, checkpoint.get("config", {}))
+        model = cls.model_class(config)
+        try:
+            model.load_state_dict(checkpoint["model"])
+        except RuntimeError as error:
+            raise ValueError(f"{source}: weights do not fit {cls.name}'s model: {error}") from error
+        return cls(config, model, checkpoint.get("test_rotations"))
+
+    @classmethod
+    def load(cls, checkpoint: str | os.PathLike[str] | None = None) -> Any:
+        """Load ``checkpoint``, or the shipped weights when it is None."""
+        path = Path(checkpoint) if checkpoint is not None else cls.shipped_weights()
+        if not path.is_file():
+            if checkpoint is None:
+                raise FileNotFoundError(
+                    f"no shipped weights for predictor {cls.name!r} at {path}; train them with "
+                    f"`s2t-gym train --predictor {cls.name} --data-dir DIR --out {path}` "
+                    "or pass --checkpoint PATH"
+                )
+            raise FileNotFoundError(f"{path}: no such checkpoint file")
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:
+            raise ValueError(f"{path}: cannot read the checkpoint ({error})") from error
+        return cls.from_checkpoint(data, str(path))

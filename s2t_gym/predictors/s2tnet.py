@@ -1,0 +1,450 @@
+"""S2TNet: spatio-temporal Transformer networks for trajectory prediction.
+
+Chen, Zhang, Wang, Ma, "S2TNet: Spatio-Temporal Transformer Networks for Trajectory
+Prediction in Autonomous Driving", ACML 2021. Embedded history features pass a stack of
+spatio-temporal Transformer encoder layers (spatial self-attention over the agents of each
+frame, then a temporal convolution), a stack of temporal Transformer encoder layers (per
+agent), and a temporal Transformer decoder that predicts the 6 future steps one at a time.
+
+Departures from the public implementation, each for a reason:
+
+* padded agent slots and unobserved frames are masked out of every attention; there is no
+  batch norm, so padding never changes a real agent's prediction;
+* the temporal stacks run only on the agents to predict (present at the last observed
+  frame); the others get constant velocity, as they are never scored;
+* the generator predicts a correction to the constant-velocity step, so an untrained model
+  starts at constant velocity's score;
+* the encoder runs once; decoding is causal in training and inference alike. Training feeds
+  the decoder its own detached rollout rather than the ground truth (teacher forcing
+  learns to copy the previous true step and drifts at test time).
+
+Shape legend: B scenes, N agent slots, T frames, C channels (d_model), H heads, M agents
+to predict, F input features.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, LENGTH, WIDTH
+from s2t_gym.predictors.learned import LearnedPredictor
+
+NUM_CATEGORIES = 5
+
+
+@dataclass
+class S2TNetConfig:
+    """Every knob of the model; saved in checkpoints. Flags marked (Table 2) are ablations."""
+
+    d_model: int = 32
+    heads: int = 4
+    spatio_temporal_layers: int = 6
+    temporal_encoder_layers: int = 6
+    decoder_layers: int = 6
+    ffn_dim: int = 64
+    tcn_kernel: int = 3
+    sc_kernel: int = 3
+    dropout: float = 0.1
+    spatial_attention: bool = True
+    """(Table 2, SS) spatial self-attention in the spatio-temporal encoder."""
+    temporal_convolution: bool = True
+    """(Table 2, TCN) temporal convolution in the spatio-temporal encoder."""
+    temporal_encoder: bool = True
+    """(Table 2, TE) the temporal Transformer encoder stack."""
+    sublayer: str = "sc"
+    """(Table 2, SC/FC) "sc" separable convolution or "fc" feed-forward, in TE and TD."""
+    features: str = "all"
+    """(Table 2, HF) "all" features or "coordinates" only."""
+    neighbour_radius: float = 0.0
+    """(Table 2, LM) 0: attend to the whole scene; r > 0: only to agents within r metres."""
+    position_scale: float = 20.0
+    velocity_scale: float = 2.0
+    residual_to_cv: bool = True
+    decoder_training: str = "detached"
+    """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model {self.d_model} is not a multiple of heads {self.heads}")
+        choices = {
+            "sublayer": ("sc", "fc"),
+            "features": ("all", "coordinates"),
+            "decoder_training": ("detached", "unrolled"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"S2TNetConfig.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
+                )
+
+    @property
+    def num_features(self) -> int:
+        return 5 if self.features == "coordinates" else 5 + 4 + NUM_CATEGORIES
+
+
+def sinusoid_encoding(length: int, channels: int) -> torch.Tensor:
+    """(length, channels) sinusoidal positional encodings (the paper's eq. 15-16)."""
+    position = torch.arange(length, dtype=torch.float32)[:, None]
+    rate = torch.exp(
+        torch.arange(0, channels, 2, dtype=torch.float32) * (-math.log(1e4) / channels)
+    )
+    table = torch.zeros(length, channels)
+    table[:, 0::2] = torch.sin(position * rate)
+    table[:, 1::2] = torch.cos(position * rate)
+    return table
+
+
+def history_features(
+    history: torch.Tensor, history_mask: torch.Tensor, config: S2TNetConfig
+) -> torch.Tensor:
+    """(B, N, T, 6), (B, N, T) -> (B, N, T, F) scaled input features, zero where unobserved.
+
+    Per frame: x, y, velocity (step from the previous frame, zero when either is missing),
+    observed flag; with "all" also length, width, cos/sin heading and the category one-hot.
+    """
+    observed = history_mask.to(history.dtype)[..., None]  # (B, N, T, 1)
+    xy = history[..., :2]
+    both = (history_mask[:, :, 1:] & history_mask[:, :, :-1])[..., None]
+    step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
+    velocity = F.pad(step, (0, 0, 1, 0))  # (B, N, T, 2)
+    # Clamp: a few tracking glitches jump tens of metres in one frame.
+    parts = [
+        (xy / config.position_scale).clamp(-10, 10),
+        (velocity / config.velocity_scale).clamp(-10, 10),
+        observed,
+    ]
+    if config.features == "all":
+        heading = history[..., HEADING]
+        category = history[..., CATEGORY].long().clamp(0, NUM_CATEGORIES)
+        parts += [
+            history[..., LENGTH : LENGTH + 1] / 5.0,
+            history[..., WIDTH : WIDTH + 1] / 2.0,
+            torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1),
+            F.one_hot(category, NUM_CATEGORIES + 1)[..., 1:].to(history.dtype),
+        ]
+    return torch.cat(parts, dim=-1) * observed
+
+
+def constant_velocity(
+    history: torch.Tensor, history_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Constant velocity as ``ConstantVelocity``: (B, N, 6, 2) future, (B, N, 2) velocity, last xy.
+
+    The velocity is (last - first observed position) / frames between them.
+    """
+    frames = torch.arange(HISTORY_STEPS)
+    seen = history_mask.any(dim=2)  # (B, N)
+    first = (
+        torch.where(history_mask, frames, HISTORY_STEPS).amin(dim=2).clamp(max=HISTORY_STEPS - 1)
+    )
+    last = torch.where(history_mask, frames, -1).amax(dim=2).clamp(min=0)  # (B, N)
+    xy = history[..., :2]
+    first_xy = torch.gather(xy, 2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    last_xy = torch.gather(xy, 2, last[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    span = (last - first).clamp(min=1)[..., None]
+    velocity = torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
+    ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(1, FUTURE_STEPS + 1)  # (B, N, 6)
+    future = last_xy[:, :, None] + velocity[:, :, None] * ahead[..., None]  # (B, N, 6, 2)
+    return torch.where(seen[..., None, None], future, 0.0), velocity, last_xy
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head scaled dot-product attention with one fused input projection."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.heads = config.heads
+        self.qkv = nn.Linear(config.d_model, 3 * config.d_model)
+        self.out = nn.Linear(config.d_model, config.d_model)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+        causal: bool = False,
+    ) -> torch.Tensor:
+        """(S, L, C) queries over (S, K, C) memory (x itself if None); mask (S, 1, L|1, K) bool."""
+        c = x.shape[-1]
+        if memory is None:
+            q, k, v = self.qkv(x).chunk(3, dim=-1)  # (S, L, C) each
+        else:
+            q = F.linear(x, self.qkv.weight[:c], self.qkv.bias[:c])
+            k, v = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:]).chunk(2, dim=-1)
+        q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in (q, k, v))
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+        return self.out(y.transpose(1, 2).flatten(2))  # (S, H, L, C/H) -> (S, L, C)
+
+
+class SpatialSelfAttention(nn.Module):
+    """Self-attention across the agents of each frame (the spatial edges of the graph)."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.attention = MultiHeadAttention(config)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C), mask (B, T, N, N) bool (query, key) -> (B, N, T, C)."""
+        b, n, t, c = x.shape
+        frames = x.transpose(1, 2).reshape(b * t, n, c)  # (B*T, N, C)
+        y = self.attention(frames, mask=mask.reshape(b * t, 1, n, n))
+        return y.reshape(b, t, n, c).transpose(1, 2)  # (B, N, T, C)
+
+
+class TemporalConvolution(nn.Module):
+    """A K x 1 convolution along time for each agent (the temporal edges of the graph)."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        k = config.tcn_kernel
+        self.conv = nn.Conv1d(config.d_model, config.d_model, k, padding=k // 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C) -> (B, N, T, C)."""
+        b, n, t, c = x.shape
+        y = self.conv(x.reshape(b * n, t, c).transpose(1, 2))  # (B*N, C, T)
+        return F.relu(y).transpose(1, 2).reshape(b, n, t, c)
+
+
+class SeparableConvolution(nn.Module):
+    """Depthwise convolution along time, then a pointwise two-layer mixing; causal if asked."""
+
+    def __init__(self, config: S2TNetConfig, causal: bool) -> None:
+        super().__init__()
+        k = config.sc_kernel
+        self.padding = (k - 1, 0) if causal else (k // 2, (k - 1) // 2)
+        self.depthwise = nn.Conv1d(config.d_model, config.d_model, k, groups=config.d_model)
+        self.expand = nn.Linear(config.d_model, config.ffn_dim)
+        self.project = nn.Linear(config.ffn_dim, config.d_model)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(S, L, C) -> (S, L, C)."""
+        y = self.depthwise(F.pad(x.transpose(1, 2), self.padding)).transpose(1, 2)  # (S, L, C)
+        return self.project(F.relu(self.expand(y)))
+
+
+class FeedForward(nn.Module):
+    """The vanilla Transformer's position-wise feed-forward block (Table 2's FC)."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.expand = nn.Linear(config.d_model, config.ffn_dim)
+        self.project = nn.Linear(config.ffn_dim, config.d_model)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.project(F.relu(self.expand(x)))
+
+
+def _sublayer(config: S2TNetConfig, causal: bool) -> nn.Module:
+    return SeparableConvolution(config, causal) if config.sublayer == "sc" else FeedForward(config)
+
+
+class SpatioTemporalEncoderLayer(nn.Module):
+    """Spatial self-attention then temporal convolution, each with residual + LayerNorm."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.spatial = SpatialSelfAttention(config) if config.spatial_attention else None
+        self.temporal = TemporalConvolution(config) if config.temporal_convolution else None
+        self.norm_spatial = nn.LayerNorm(config.d_model)
+        self.norm_temporal = nn.LayerNorm(config.d_model)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C), spatial mask (B, T, N, N) -> (B, N, T, C)."""
+        if self.spatial is not None:
+            x = self.norm_spatial(x + self.dropout(self.spatial(x, mask)))
+        if self.temporal is not None:
+            x = self.norm_temporal(x + self.dropout(self.temporal(x)))
+        return x
+
+
+class TemporalEncoderLayer(nn.Module):
+    """Temporal self-attention of each agent over its frames, then the SC (or FC) sub-layer."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.attention = MultiHeadAttention(config)
+        self.sublayer = _sublayer(config, causal=False)
+        self.norm_attention = nn.LayerNorm(config.d_model)
+        self.norm_sublayer = nn.LayerNorm(config.d_model)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        """(M, T, C), observed frames (M, 1, 1, T) bool -> (M, T, C)."""
+        x = self.norm_attention(x + self.dropout(self.attention(x, mask=key_mask)))
+        return self.norm_sublayer(x + self.dropout(self.sublayer(x)))
+
+
+class TemporalDecoderLayer(nn.Module):
+    """Causal self-attention, attention over the agent's encoding, causal SC sub-layer."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.self_attention = MultiHeadAttention(config)
+        self.cross_attention = MultiHeadAttention(config)
+        self.sublayer = _sublayer(config, causal=True)
+        self.norms = nn.ModuleList(nn.LayerNorm(config.d_model) for _ in range(3))
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(
+        self, y: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """(M, L, C) decoder states, (M, T, C) encoder output, (M, 1, 1, T) -> (M, L, C)."""
+        y = self.norms[0](y + self.dropout(self.self_attention(y, causal=True)))
+        y = self.norms[1](y + self.dropout(self.cross_attention(y, memory, key_mask)))
+        return self.norms[2](y + self.dropout(self.sublayer(y)))
+
+
+class TrajectoryGenerator(nn.Module):
+    """Linear map of decoder states to a (scaled) step correction; zero at initialisation."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.linear = nn.Linear(config.d_model, 2)
+        if config.residual_to_cv:
+            nn.init.zeros_(self.linear.weight)
+            nn.init.zeros_(self.linear.bias)
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        """(M, L, C) -> (M, L, 2)."""
+        return self.linear(y)
+
+
+@contextmanager
+def _dropout(model: nn.Module, enabled: bool) -> Iterator[None]:
+    """Switch the model's dropout layers on or off for a block, then restore them."""
+    layers = [m for m in model.modules() if isinstance(m, nn.Dropout)]
+    before = [m.training for m in layers]
+    for m in layers:
+        m.train(enabled)
+    try:
+        yield
+    finally:
+        for m, mode in zip(layers, before, strict=True):
+            m.train(mode)
+
+
+class S2TNet(nn.Module):
+    """The whole network: (B, N, 6, 6) history -> (B, N, 6, 2) future positions."""
+
+    def __init__(self, config: S2TNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config.d_model
+        self.embedding = nn.Linear(config.num_features, c)
+        self.decoder_embedding = nn.Linear(4, c)
+        self.register_buffer(
+            "positional", sinusoid_encoding(HISTORY_STEPS + FUTURE_STEPS, c), persistent=False
+        )
+        use_st = config.spatial_attention or config.temporal_convolution
+        self.spatio_temporal = nn.ModuleList(
+            SpatioTemporalEncoderLayer(config)
+            for _ in range(config.spatio_temporal_layers if use_st else 0)
+        )
+        self.temporal_encoder = nn.ModuleList(
+            TemporalEncoderLayer(config)
+            for _ in range(config.temporal_encoder_layers if config.temporal_encoder else 0)
+        )
+        self.decoder = nn.ModuleList(
+            TemporalDecoderLayer(config) for _ in range(config.decoder_layers)
+        )
+        self.generator = TrajectoryGenerator(config)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def spatial_mask(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
+        """(B, T, N, N) bool: query i may attend key j (j observed, near enough; or j == i)."""
+        observed = history_mask.transpose(1, 2)  # (B, T, N)
+        n = observed.shape[-1]
+        mask = observed[:, :, None, :] | torch.eye(n, dtype=torch.bool)  # (B, T, N, N)
+        if self.config.neighbour_radius > 0:
+            xy = history[..., :2].transpose(1, 2)  # (B, T, N, 2)
+            near = torch.cdist(xy, xy) <= self.config.neighbour_radius  # (B, T, N, N)
+            mask = mask & (near | torch.eye(n, dtype=torch.bool))
+        return mask
+
+    def encode(
+        self, history: torch.Tensor, history_mask: torch.Tensor, index: tuple[torch.Tensor, ...]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoder output (M, T, C) and observed-frame mask (M, 1, 1, T) of agents ``index``."""
+        x = self.embedding(history_features(history, history_mask, self.config))  # (B, N, T, C)
+        x = self.dropout(x + self.positional[:HISTORY_STEPS])
+        if len(self.spatio_temporal):
+            mask = self.spatial_mask(history, history_mask)
+            for layer in self.spatio_temporal:
+                x = layer(x, mask)
+        memory = x[index]  # (M, T, C)
+        key_mask = history_mask[index][:, None, None, :]  # (M, 1, 1, T)
+        for layer in self.temporal_encoder:
+            memory = layer(memory, key_mask)
+        return memory, key_mask
+
+    def decode(
+        self, memory: torch.Tensor, key_mask: torch.Tensor, steps: torch.Tensor, cv: torch.Tensor
+    ) -> torch.Tensor:
+        """Step corrections (M, L, 2) from the previous steps (M, L, 2) and CV velocity (M, 2)."""
+        scale = self.config.velocity_scale
+        inputs = torch.cat([steps, cv[:, None].expand_as(steps)], dim=-1) / scale  # (M, L, 4)
+        length = steps.shape[1]
+        positional = self.positional[HISTORY_STEPS : HISTORY_STEPS + length]
+        y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
+        for layer in self.decoder:
+            y = layer(y, memory, key_mask)
+        return self.generator(y) * scale
+
+    def forward(
+        self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, N, 6, 6) float, (B, N, 6) bool, (B, N) long -> (B, N, 6, 2) future x, y."""
+        b, n = history.shape[:2]
+        if history.shape[2:] != (HISTORY_STEPS, 6) or history_mask.shape != (b, n, HISTORY_STEPS):
+            raise ValueError(
+                f"S2TNet: expected history (B, N, {HISTORY_STEPS}, 6) and history_mask "
+                f"(B, N, {HISTORY_STEPS}), got {tuple(history.shape)} and "
+                f"{tuple(history_mask.shape)}"
+            )
+        history_mask = history_mask.bool()
+        baseline, velocity, last_xy = constant_velocity(history, history_mask)
+        index = history_mask[:, :, -1].nonzero(as_tuple=True)  # agents to predict: (M,), (M,)
+        if index[0].numel() == 0:
+            return baseline
+        memory, key_mask = self.encode(history, history_mask, index)
+        cv = velocity[index]  # (M, 2)
+        base = cv if self.config.residual_to_cv else torch.zeros_like(cv)
+        # The first decoder input is the last observed step (CV where that is unknown).
+        last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
+        first = torch.where(history_mask[index][:, -2:-1], last_step, cv)  # (M, 2)
+        detached = self.training and self.config.decoder_training == "detached"
+        steps = first[:, None]  # (M, 1, 2)
+        # The detached rollout runs without dropout, as the decoder's inputs will at test time.
+        with (
+            torch.set_grad_enabled(torch.is_grad_enabled() and not detached),
+            _dropout(self, enabled=self.training and not detached),
+        ):
+            for _ in range(FUTURE_STEPS):
+                correction = self.decode(memory, key_mask, steps, cv)[:, -1]  # (M, 2)
+                steps = torch.cat([steps, (base + correction)[:, None]], dim=1)
+        if detached:
+            # One parallel causal pass on the model's own rollout, with gradients.
+            steps = base[:, None] + self.decode(memory, key_mask, steps[:, :-1], cv)
+        else:
+            steps = steps[:, 1:]  # (M, 6, 2)
+        future = last_xy[index][:, None] + steps.cumsum(dim=1)  # (M, 6, 2)
+        return baseline.index_put(index, future.to(baseline.dtype))
+
+
+class S2TNetPredictor(LearnedPredictor):
+    """S2TNet behind the predictor interface; averages 4 rotations of the scene by default."""
+
+    name: ClassVar[str] = "s2tnet"
+    model_class: ClassVar[type[nn.Module]] = S2TNet
+    config_class: ClassVar[type] = S2TNetConfig
+    default_test_rotations: ClassVar[int] = 4

@@ -1,0 +1,567 @@
+"""One training loop for every learned predictor (``s2t-gym train``).
+
+The predictor is named in the registry; its class (a ``LearnedPredictor``) gives the model
+and config classes. The loop: windows of the training files bucketed by agent count and
+padded per batch; a random true rotation of each scene; a masked loss on future positions
+or steps, weighted per category by the metric's weight over the category's frequency; Adam
+with the Noam schedule and an optional final linear decay; an exponential moving average
+of the weights; validation with the official metric on held-out whole files, keeping the
+best checkpoint; TensorBoard logs; atomic checkpoints from which a killed run resumes.
+
+All randomness of a step (batch order, rotations, dropout) is a function of the seed, the
+step and the rank, so a resumed run is the same as an uninterrupted one. Under ``torchrun``
+the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from s2t_gym.data.apolloscape import load_windows, select_files, train_files
+from s2t_gym.data.scenes import SceneBatch
+from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.metrics import CATEGORY_WEIGHTS, DisplacementMetrics
+from s2t_gym.predictors.base import predictor_class
+from s2t_gym.predictors.learned import (
+    LearnedPredictor,
+    config_from_dict,
+    rotate_history,
+    rotate_xy,
+    save_checkpoint,
+)
+
+logger = logging.getLogger(__name__)
+
+LOSSES = ("l2", "mse", "l1")
+TARGETS = ("positions", "displacements")
+# Metric category of each object type: 1, 2 vehicle; 3 pedestrian; 4 bicycle; 5 not scored.
+_METRIC_CATEGORY = {1: "v", 2: "v", 3: "p", 4: "b"}
+
+
+@dataclass
+class TrainConfig:
+    """The training recipe; saved in every checkpoint (model knobs live in the model config)."""
+
+    steps: int = 3000
+    batch_size: int = 64
+    loss: str = "l2"
+    """"l2" Euclidean distance per point (what ADE measures), "mse" its square, "l1" |dx|+|dy|."""
+    target: str = "positions"
+    """Loss on future "positions" or per-step "displacements"."""
+    category_weights: bool = True
+    rotate: bool = True
+    warmup: int = 5000
+    lr_scale: float = 1.0
+    decay_steps: int = 0
+    """Linear decay of the learning rate to zero over the last ``decay_steps`` steps."""
+    ema_decay: float = 0.0
+    """Decay of the moving average of weights that is validated and saved; 0: none."""
+    grad_clip: float = 1.0
+    val_every: int = 250
+    val_rotations: int = 1
+    checkpoint_every: int = 50
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"TrainConfig.loss: expected one of {LOSSES}, got {self.loss!r}")
+        if self.target not in TARGETS:
+            raise ValueError(f"TrainConfig.target: expected one of {TARGETS}, got {self.target!r}")
+        for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"TrainConfig.{name}: expected at least 1, got {getattr(self, name)}"
+                )
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(
+                f"TrainConfig.ema_decay: expected 0 <= decay < 1, got {self.ema_decay}"
+            )
+
+
+def noam_rate(step: int, config: TrainConfig, d_model: int) -> float:
+    """The paper's rate d^-0.5 min(s^-0.5, s w^-1.5) at 0-based ``step``, then the decay."""
+    s = step + 1
+    rate = config.lr_scale * d_model**-0.5 * min(s**-0.5, s * config.warmup**-1.5)
+    if config.decay_steps and step >= config.steps - config.decay_steps:
+        rate *= max(config.steps - step, 0) / config.decay_steps
+    return rate
+
+
+def _tensors(batch: SceneBatch) -> dict[str, torch.Tensor]:
+    return {
+        "history": torch.from_numpy(batch.history),
+        "history_mask": torch.from_numpy(batch.history_mask),
+        "category": torch.from_numpy(batch.category),
+        "future": torch.from_numpy(batch.future),
+        "future_mask": torch.from_numpy(batch.future_mask),
+        "future_category": torch.from_numpy(batch.future_category),
+    }
+
+
+class WindowSet:
+    """Windows of some files as tensors, cut into batches padded only to their widest scene."""
+
+    def __init__(self, windows: SceneBatch) -> None:
+        scored = (windows.future_mask & windows.considered[:, :, None]).any(axis=(1, 2))
+        # Windows with nothing to score carry no loss (and would leave DDP with unused weights).
+        self.windows = windows[np.flatnonzero(scored)].compact()
+        self.data = _tensors(self.windows)
+        self.width = windows.agent_mask.sum(axis=1)[scored]
+        self.size = int(scored.sum())
+
+    def batch(self, index: np.ndarray) -> dict[str, torch.Tensor]:
+        """The windows ``index`` with trailing padding slots dropped."""
+        width = max(int(self.width[index].max()), 1)
+        return {k: v[index, :width] for k, v in self.data.items()}
+
+    def batches(self, batch_size: int, generator: torch.Generator) -> list[np.ndarray]:
+        """One epoch: shuffled windows, sorted by agent count within chunks of 16 batches."""
+        order = torch.randperm(self.size, generator=generator).numpy()
+        chunk = 16 * batch_size
+        out = []
+        for start in range(0, self.size, chunk):
+            part = order[start : start + chunk]
+            part = part[np.argsort(self.width[part], kind="stable")]
+            out += [part[i : i + batch_size] for i in range(0, part.size, batch_size)]
+        shuffled = torch.randperm(len(out), generator=generator).tolist()
+        return [out[i] for i in shuffled]
+
+
+def category_weights(windows: SceneBatch) -> torch.Tensor:
+    """(6,) loss weight per object type: metric weight / frequency, mean 1 over scored points."""
+    scored = windows.future_mask & windows.considered[:, :, None]
+    types = windows.future_category[scored]
+    counts = np.bincount(types, minlength=6).astype(np.float64)
+    share = {c: counts[[t for t, m in _METRIC_CATEGORY.items() if m == c]].sum() for c in "vpb"}
+    weights = np.zeros(6)
+    for t, c in _METRIC_CATEGORY.items():
+        if share[c]:
+            weights[t] = CATEGORY_WEIGHTS[c] / share[c]
+    weights *= counts.sum() / max((weights * counts).sum(), 1e-12)
+    return torch.tensor(weights, dtype=torch.float32)
+
+
+def trajectory_loss(
+    prediction: torch.Tensor,
+    batch: dict[str, torch.Tensor],
+    config: TrainConfig,
+    weights: torch.Tensor | None,
+) -> torch.Tensor:
+    """Masked loss over the considered agents' known future points; (B, N, 6, 2) prediction."""
+    future, mask = batch["future"], batch["future_mask"]
+    considered = batch["history_mask"][:, :, -1]
+    weight = (mask & considered[..., None]).float()  # (B, N, 6)
+    if weights is not None:
+        weight = weight * weights[batch["future_category"]]
+    diff = prediction - future  # (B, N, 6, 2)
+    if config.target == "displacements":
+        last = batch["history"][:, :, -1:, :2]  # (B, N, 1, 2)
+        step_pred = prediction - torch.cat([last, prediction[:, :, :-1]], dim=2)
+        step_true = future - torch.cat([last, future[:, :, :-1]], dim=2)
+        diff = step_pred - step_true
+        known_before = torch.cat([considered[..., None], mask[:, :, :-1]], dim=2)
+        weight = weight * known_before
+    if config.loss == "l2":
+        per_point = (diff.pow(2).sum(-1) + 1e-9).sqrt()
+    elif config.loss == "mse":
+        per_point = diff.pow(2).sum(-1)
+    else:
+        per_point = diff.abs().sum(-1)
+    return (per_point * weight).sum() / (mask & considered[..., None]).sum().clamp(min=1)
+
+
+def augment(batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Turn every scene by its own random angle about the scene centre (a true rotation)."""
+    angle = torch.rand(batch["history"].shape[0], generator=generator) * (2 * math.pi)
+    out = dict(batch)
+    out["history"] = rotate_history(batch["history"], angle)
+    out["future"] = rotate_xy(batch["future"], angle[:, None, None])
+    return out
+
+
+def validate(
+    predictor: LearnedPredictor, windows: WindowSet, batch_size: int = 128
+) -> dict[str, float]:
+    """The official metric of ``predictor`` over ``windows`` (batched by agent count)."""
+    metrics = DisplacementMetrics()
+    order = np.argsort(windows.width, kind="stable")
+    for start in range(0, order.size, batch_size):
+        index = order[start : start + batch_size]
+        batch = windows.batch(index)
+        prediction = predictor.predict_tensors(
+            batch["history"], batch["history_mask"], batch["category"]
+        )
+        metrics.update(
+            prediction.numpy(),
+            batch["future"].numpy(),
+            batch["future_mask"].numpy(),
+            batch["future_category"].numpy(),
+            batch["history_mask"][:, :, -1].numpy(),
+        )
+    return metrics.result()
+
+
+def _differences(saved: dict[str, Any], current: dict[str, Any], ignore: tuple[str, ...]) -> list:
+    keys = sorted((set(saved) | set(current)) - set(ignore))
+    return [
+        f"{k}: {saved.get(k)!r} -> {current.get(k)!r}"
+        for k in keys
+        if saved.get(k) != current.get(k)
+    ]
+
+
+def train(
+    predictor_name: str,
+    train_windows: SceneBatch,
+    val_windows: SceneBatch | None,
+    out: str | os.PathLike[str],
+    config: TrainConfig | None = None,
+    model_config: Any = None,
+    resume: bool = False,
+    minutes: float | None = None,
+    log_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train ``predictor_name``; write the best (or last) model to ``out``.
+
+    The resumable training state goes to ``<out>.state.pt`` every ``checkpoint_every`` steps;
+    ``resume=True`` continues from it (an error if its configs differ from these). Stops
+    after ``config.steps`` steps or ``minutes`` of wall-clock time, whichever comes first.
+    Returns a summary: step reached, best validation scores, seconds spent.
+    """
+    config = config or TrainConfig()
+    cls = predictor_class(predictor_name)
+    if not (isinstance(cls, type) and issubclass(cls, LearnedPredictor)):
+        raise ValueError(
+            f"predictor {predictor_name!r} is not a learned predictor; nothing to train"
+        )
+    model_config = model_config if model_config is not None else cls.config_class()
+    out = Path(out)
+    state_path = out.with_name(out.name + ".state.pt")
+    distributed = dist.is_available() and dist.is_initialized()
+    rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
+
+    torch.manual_seed(config.seed)
+    model = cls.model_class(model_config)
+    ema = copy.deepcopy(model) if config.ema_decay else None
+    optimizer = torch.optim.Adam(model.parameters(), lr=0.0, betas=(0.9, 0.98), eps=1e-9)
+    summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
+    step = 0
+    if resume and state_path.is_file():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        changed = _differences(state["train_config"], dataclasses.asdict(config), ("steps",))
+        changed += _differences(state["config"], dataclasses.asdict(model_config), ())
+        if state["predictor"] != cls.name or changed:
+            raise ValueError(f"{state_path}: cannot resume, the run's settings differ: {changed}")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
+        step, summary = state["step"], state["summary"]
+        logger.info("resuming %s from step %d", state_path, step)
+
+    trained = nn.parallel.DistributedDataParallel(model) if distributed else model
+    data = WindowSet(train_windows)
+    validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
+    weights = category_weights(data.windows) if config.category_weights else None
+    d_model = int(getattr(model_config, "d_model", 32))
+    per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
+    if per_epoch < 1:
+        raise ValueError(f"{data.size} training windows are too few for {world} x batch size")
+    writer = _writer(log_dir) if rank == 0 and log_dir is not None else None
+    bar = _progress(step, config.steps, enabled=progress and rank == 0)
+    started, epoch_cache = time.monotonic(), (-1, [])
+
+    def save_state() -> None:
+        state = {
+            "predictor": cls.name,
+            "config": dataclasses.asdict(model_config),
+            "train_config": dataclasses.asdict(config),
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "ema": ema.state_dict() if ema is not None else None,
+            "step": step,
+            "summary": summary,
+        }
+        save_checkpoint(state_path, state)
+
+    def publish(scores: dict[str, float] | None) -> None:
+        """Write ``out`` when the validated weights are the best so far (or no validation)."""
+        final = ema if ema is not None else model
+        best = summary["best"]
+        if scores is None or best is None or scores["WSADE"] < best["WSADE"]:
+            if scores is not None:
+                summary["best"], summary["best_step"] = scores, step
+            cls(model_config, copy.deepcopy(final)).save(
+                out, train_config=dataclasses.asdict(config), step=step, scores=scores
+            )
+
+    loss_value = float("nan")
+    while step < config.steps:
+        if minutes is not None and _out_of_time(started, minutes, distributed):
+            logger.info("stopping after %.1f minutes at step %d", minutes, step)
+            break
+        epoch, position = divmod(step, per_epoch)
+        if epoch_cache[0] != epoch:
+            epoch_cache = (
+                epoch,
+                data.batches(config.batch_size, _generator(config.seed, epoch, 0)),
+            )
+        index = epoch_cache[1][position * world + rank]
+        generator = _generator(config.seed, step, rank + 1)
+        torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
+        batch = data.batch(index)
+        if config.rotate:
+            batch = augment(batch, generator)
+        for group in optimizer.param_groups:
+            group["lr"] = noam_rate(step, config, d_model)
+        model.train()
+        prediction = trained(batch["history"], batch["history_mask"], batch["category"])
+        loss = trajectory_loss(prediction, batch, config, weights)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip:
+            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        if ema is not None:
+            with torch.no_grad():
+                for average, current in zip(ema.parameters(), model.parameters(), strict=True):
+                    average.lerp_(current, 1.0 - config.ema_decay)
+        step += 1
+        loss_value = float(loss.detach())
+        if writer is not None:
+            writer.add_scalar("train/loss", loss_value, step)
+            writer.add_scalar("train/lr", noam_rate(step - 1, config, d_model), step)
+        if rank == 0:
+            scores = None
+            if validation is not None and (step % config.val_every == 0 or step == config.steps):
+                final = ema if ema is not None else model
+                scores = validate(cls(model_config, final, config.val_rotations), validation)
+                summary["history"].append(
+                    {"step": step, "WSADE": scores["WSADE"], "WSFDE": scores["WSFDE"]}
+                )
+                publish(scores)
+                logger.info(
+                    "step %d loss %.4f val WSADE %.4f WSFDE %.4f",
+                    step,
+                    loss_value,
+                    scores["WSADE"],
+                    scores["WSFDE"],
+                )
+                if writer is not None:
+                    for key in ("WSADE", "WSFDE", "ADEv", "ADEp", "ADEb"):
+                        writer.add_scalar(f"val/{key}", scores[key], step)
+            elif validation is None and step % config.checkpoint_every == 0:
+                publish(None)
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                save_state()
+            bar.update(1)
+            best = summary["best"]
+            bar.set_postfix(
+                loss=f"{loss_value:.3f}", val_WSADE=f"{best['WSADE']:.3f}" if best else "-"
+            )
+    if rank == 0:
+        if validation is None:
+            publish(None)
+        save_state()
+        bar.close()
+        if writer is not None:
+            writer.close()
+    if distributed:
+        dist.barrier()
+    summary.update(step=step, loss=loss_value, seconds=time.monotonic() - started)
+    return summary
+
+
+def _out_of_time(started: float, minutes: float, distributed: bool) -> bool:
+    """Whether the time is up; under DDP every rank stops at the same step."""
+    late = torch.tensor(float(time.monotonic() - started > 60 * minutes))
+    if distributed:
+        dist.all_reduce(late, op=dist.ReduceOp.MAX)
+    return bool(late)
+
+
+def _generator(seed: int, index: int, stream: int) -> torch.Generator:
+    """A generator for one (epoch or step, stream): randomness that survives a restart."""
+    return torch.Generator().manual_seed(((seed * 1_000_003 + index) * 1009 + stream) % 2**63)
+
+
+def _writer(log_dir: str | os.PathLike[str]) -> Any:
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(log_dir))
+
+
+def _progress(start: int, total: int, enabled: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, disable=not enabled, mininterval=5.0, desc="train")
+
+
+_HELP = {
+    "steps": "optimizer steps in all (the schedule's length)",
+    "batch_size": "windows per step and process",
+    "loss": "l2 (Euclidean distance, the metric's), mse (its square, the paper's) or l1 "
+    "(the public code's)",
+    "target": "loss on future positions or on per-step displacements",
+    "category_weights": "weight each point by metric weight / frequency of its category",
+    "rotate": "random rotation of every scene",
+    "warmup": "Noam warm-up steps",
+    "lr_scale": "factor on the Noam learning rate",
+    "decay_steps": "linear decay of the rate to zero over the last N steps",
+    "ema_decay": "moving average of the weights that is validated and saved (0: off)",
+    "grad_clip": "clip the gradient norm (0: off)",
+    "val_every": "steps between validations",
+    "val_rotations": "test-time rotations averaged in validation",
+    "checkpoint_every": "steps between resumable checkpoints",
+    "seed": "seed of every random choice",
+}
+
+
+def add_train_arguments(parser: Any) -> None:
+    """Options of ``s2t-gym train`` (one per ``TrainConfig`` field, plus data and output)."""
+    from s2t_gym.cli import finite_float, positive_int
+
+    parser.add_argument("--predictor", required=True, help="learned predictor to train (s2tnet)")
+    parser.add_argument(
+        "--data-dir", default=None, help="ApolloScape folder ($S2T_APOLLOSCAPE_DIR)"
+    )
+    parser.add_argument(
+        "--train-files",
+        nargs="+",
+        default=None,
+        metavar="F",
+        help="training sequences (default: every file not in --val-files)",
+    )
+    parser.add_argument(
+        "--val-files",
+        nargs="+",
+        default=None,
+        metavar="F",
+        help="held-out sequences (default: the fixed split; 'none': no validation)",
+    )
+    parser.add_argument("--out", required=True, help="checkpoint of the best (or last) model")
+    parser.add_argument(
+        "--minutes",
+        type=finite_float,
+        default=None,
+        help="stop after this wall-clock time (resumable)",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue from <out>.state.pt if it exists"
+    )
+    parser.add_argument("--log-dir", default=None, help="TensorBoard folder (default: <out>.logs)")
+    parser.add_argument(
+        "--threads",
+        type=positive_int,
+        default=None,
+        help="torch threads per process (default: cores / processes)",
+    )
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model config fields, e.g. temporal_encoder=False sublayer=fc",
+    )
+    for field in dataclasses.fields(TrainConfig):
+        flag = "--" + field.name.replace("_", "-")
+        if field.type in ("bool", bool):
+            parser.add_argument(
+                flag, action=argparse_bool(), default=field.default, help=_HELP[field.name]
+            )
+        else:
+            kind = {"int": positive_int, "float": finite_float}.get(str(field.type), str)
+            if field.name in ("decay_steps",):
+                kind = int
+            parser.add_argument(
+                flag,
+                type=kind,
+                default=field.default,
+                help=f"{_HELP[field.name]} ({field.default})",
+            )
+
+
+def argparse_bool() -> Any:
+    import argparse
+
+    return argparse.BooleanOptionalAction
+
+
+def parse_model_settings(cls: type[LearnedPredictor], settings: list[str]) -> Any:
+    """The model config from ``KEY=VALUE`` strings (values as Python literals)."""
+    import ast
+
+    values: dict[str, Any] = {}
+    for item in settings:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            values[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            values[key] = text
+    return config_from_dict(cls.config_class, values)
+
+
+def run_train(args: Any) -> int:
+    """``s2t-gym train``: load the files, train, print the best validation scores."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    cls = predictor_class(args.predictor)
+    if not (isinstance(cls, type) and issubclass(cls, LearnedPredictor)):
+        raise ValueError(f"predictor {args.predictor!r} is not a learned predictor")
+    model_config = parse_model_settings(cls, args.set)
+    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    val_names = list(VALIDATION_FILES) if args.val_files is None else args.val_files
+    val_names = [] if [n.lower() for n in val_names] == ["none"] else val_names
+    val_paths = select_files(args.data_dir, val_names) if val_names else []
+    if args.train_files is None:
+        held = {p.name for p in val_paths}
+        train_paths = [p for p in train_files(args.data_dir) if p.name not in held]
+    else:
+        train_paths = select_files(args.data_dir, args.train_files)
+    logger.info("training on %d files, validating on %d", len(train_paths), len(val_paths))
+    summary = train(
+        args.predictor,
+        load_windows(train_paths),
+        load_windows(val_paths) if val_paths else None,
+        args.out,
+        config,
+        model_config,
+        resume=args.resume,
+        minutes=args.minutes,
+        log_dir=args.log_dir or f"{args.out}.logs",
+    )
+    if int(os.environ.get("RANK", "0")) == 0:
+        best = summary["best"]
+        scores = (
+            f"best WSADE {best['WSADE']:.4f} WSFDE {best['WSFDE']:.4f} at step "
+            f"{summary['best_step']}"
+            if best
+            else "no validation"
+        )
+        print(
+            f"trained {summary['step']} steps in {summary['seconds']:.0f} s; {scores}; "
+            f"wrote {args.out}"
+        )
+    if world > 1:
+        dist.destroy_process_group()
+    return 0
