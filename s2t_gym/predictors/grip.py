@@ -1,0 +1,396 @@
+"""GRIP++: graph convolution over a proximity graph plus GRU seq2seq decoders.
+
+Li, Ying and Chuah, "GRIP++: Enhanced Graph-based Interaction-aware Trajectory Prediction for
+Autonomous Driving", arXiv:1907.07792 (2019/2020); the ApolloScape recipe of its public code.
+Scene -> per-frame displacement features -> input normalisation -> 3 graph-convolution blocks
+(spatial graph convolution over hops 0, 1, 2 of the 10 m graph at the last observed frame, then
+a temporal convolution, residual) -> per agent, GRU encoder and autoregressive GRU decoders
+(the mean of three) -> 6 future displacements, summed onto the last observed position.
+
+``GripConfig(published=True)`` is the published recipe. ``published=False`` keeps the
+architecture and changes what the published model does poorly:
+
+* inputs: heading as (cos, sin), so that a rotated scene gives rotated inputs; length, width
+  and a category embedding;
+* edge importance: a weight per hop scaling the fixed graph, instead of a dense slot-indexed
+  matrix added to it (which ties a learned weight to an agent's slot number and links every
+  pair of agents, however far apart);
+* decoding starts from the mean history velocity rather than the last, noisy, displacement,
+  with zero-initialised output layers, so the untrained model is constant velocity.
+
+Padding never reaches a real agent: padded slots have no edges, normalisation statistics
+count real agents only, and padded outputs are zeroed after every layer.
+
+Shape legend: B scenes, N agent slots, T history steps, C channels, K graph hops,
+R agents of the batch present at the last history frame, S future steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from s2t_gym.data.scenes import (
+    CATEGORIES,
+    FUTURE_STEPS,
+    HEADING,
+    HISTORY_STEPS,
+    LENGTH,
+    NUM_FEATURES,
+    WIDTH,
+)
+from s2t_gym.predictors.learned import LearnedPredictor
+
+
+@dataclass(frozen=True)
+class GripConfig:
+    """Every knob of the model; the defaults are the published ApolloScape model."""
+
+    published: bool = True
+    """True: the published inputs and trainable graph; False: the improvements above."""
+    channels: int = 64
+    num_blocks: int = 3
+    temporal_kernel: int = 5
+    max_hop: int = 2
+    neighbour_distance: float = 10.0
+    """Metres; agents closer than this at the last observed frame are neighbours."""
+    max_agents: int = 120
+    """Slots of the published trainable graph (its size is fixed); more agents are an error."""
+    hidden: int = 60
+    gru_layers: int = 2
+    num_decoders: int = 3
+    dropout: float = 0.5
+    """On the decoder GRU's output, as published."""
+    category_embedding: int = 4
+    """Size of the category embedding (published=False only)."""
+
+    def __post_init__(self) -> None:
+        if self.temporal_kernel % 2 != 1:
+            raise ValueError(f"temporal_kernel must be odd, got {self.temporal_kernel}")
+        for name in (
+            "channels",
+            "num_blocks",
+            "hidden",
+            "gru_layers",
+            "num_decoders",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"GripConfig.{name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def num_hops(self) -> int:
+        return self.max_hop + 1
+
+    @property
+    def in_channels(self) -> int:
+        # published: dx, dy, heading, mask; else dx, dy, cos, sin, mask, length, width, category.
+        return 4 if self.published else 7 + self.category_embedding
+
+
+def displacement_features(history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
+    """(B, N, T, F), (B, N, T) bool -> (B, N, T, 2) step from the previous frame.
+
+    Zero at the first frame and wherever this or the previous frame is missing.
+    """
+    xy = history[..., :2]  # (B, N, T, 2)
+    both = (history_mask[:, :, 1:] & history_mask[:, :, :-1]).unsqueeze(-1)  # (B, N, T-1, 1)
+    step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
+    return torch.cat([torch.zeros_like(step[:, :, :1]), step], dim=2)  # (B, N, T, 2)
+
+
+def last_position_and_velocity(
+    history: torch.Tensor, history_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, T, F), (B, N, T) bool -> last observed x, y and mean velocity, (B, N, 2) each.
+
+    The velocity is constant velocity's: (last - first observed position) / frames between
+    them, zero for an agent seen once.
+    """
+    steps = history_mask.shape[2]
+    first = history_mask.float().argmax(dim=2)  # (B, N)
+    last = steps - 1 - history_mask.flip(2).float().argmax(dim=2)  # (B, N)
+    xy = history[..., :2]  # (B, N, T, 2)
+    first_xy = xy.gather(2, first[:, :, None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (B, N, 2)
+    last_xy = xy.gather(2, last[:, :, None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (B, N, 2)
+    span = (last - first).clamp(min=1).unsqueeze(-1).to(history.dtype)  # (B, N, 1)
+    return last_xy, (last_xy - first_xy) / span
+
+
+def neighbour_graph(
+    position: torch.Tensor,
+    present: torch.Tensor,
+    real: torch.Tensor,
+    distance: float,
+    max_hop: int,
+) -> torch.Tensor:
+    """The fixed graph of each scene, split by hop and degree-normalised.
+
+    Args:
+        position: (B, N, 2) x, y at the last observed frame.
+        present: (B, N) bool, present at that frame: only these have neighbours.
+        real: (B, N) bool, real agents: each has its hop-0 self loop, padding has nothing.
+        distance: agents closer than this are one hop apart.
+        max_hop: hops kept.
+
+    Returns:
+        (B, max_hop + 1, N, N) float: ``A[b, k, i, j]`` weighs agent i's message to agent j when
+        they are exactly k hops apart; each column j sums to 1 over i and k (0 for padding).
+    """
+    n = position.shape[1]
+    eye = torch.eye(n, dtype=torch.bool, device=position.device)
+    close = torch.cdist(position, position) < distance  # (B, N, N)
+    edges = close & present[:, :, None] & present[:, None, :]
+    reach = (eye & real[:, :, None]) | edges  # (B, N, N) within one hop
+    link = reach.float()
+    hop = torch.full(reach.shape, max_hop + 1, dtype=torch.long, device=position.device)
+    hop[eye & real[:, :, None]] = 0
+    within = reach
+    for k in range(1, max_hop + 1):
+        hop[within & (hop > max_hop)] = k
+        within = (within.float() @ link) > 0  # (B, N, N) within k + 1 hops
+    adjacency = (hop <= max_hop).float()  # (B, N, N)
+    degree = adjacency.sum(dim=1, keepdim=True)  # (B, 1, N) column sums
+    normalised = adjacency / degree.clamp(min=1.0)
+    hops = torch.arange(max_hop + 1, device=position.device)
+    return normalised[:, None] * (hop[:, None] == hops[None, :, None, None])  # (B, K, N, N)
+
+
+class MaskedBatchNorm(nn.Module):
+    """Batch normalisation per channel whose statistics count real agents only.
+
+    Padded slots are left out of the mean and variance (so padding cannot shift real agents'
+    features while training) and are zero on output.
+    """
+
+    def __init__(self, channels: int, momentum: float = 0.1, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.momentum, self.eps = momentum, eps
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.register_buffer("running_mean", torch.zeros(channels))
+        self.register_buffer("running_var", torch.ones(channels))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C), (B, N, 1, 1) float 0/1 -> (B, N, T, C)."""
+        if self.training:
+            count = (mask.sum() * x.shape[2]).clamp(min=1.0)
+            mean = (x * mask).sum(dim=(0, 1, 2)) / count  # (C,)
+            var = ((x - mean) * mask).pow(2).sum(dim=(0, 1, 2)) / count  # (C,)
+            with torch.no_grad():
+                unbiased = var * count / (count - 1).clamp(min=1.0)
+                self.running_mean.lerp_(mean, self.momentum)
+                self.running_var.lerp_(unbiased, self.momentum)
+        else:
+            mean, var = self.running_mean, self.running_var
+        scale = self.weight * torch.rsqrt(var + self.eps)  # (C,)
+        return (x * scale + (self.bias - mean * scale)) * mask
+
+
+class GraphConvolution(nn.Module):
+    """Spatial graph convolution: per hop, a 1x1 convolution then a sum over that hop's graph."""
+
+    def __init__(self, in_channels: int, out_channels: int, num_hops: int) -> None:
+        super().__init__()
+        self.num_hops = num_hops
+        self.linear = nn.Linear(in_channels, out_channels * num_hops)
+
+    def forward(self, x: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C_in), (B, K, N, N) -> (B, N, T, C_out)."""
+        b, n, t, _ = x.shape
+        x = self.linear(x).view(b, n, t, self.num_hops, -1)  # (B, N, T, K, C_out)
+        return torch.einsum("bntkc,bknm->bmtc", x, graph)  # (B, N, T, C_out)
+
+
+class TemporalConvolution(nn.Module):
+    """Normalise, ReLU, convolve each agent's features over time (kernel K x 1), normalise.
+
+    The convolution is a linear layer over K time-shifted copies (zero-padded), which runs
+    several times faster on CPU than a (K, 1) 2-D convolution of these small sizes.
+    """
+
+    def __init__(self, channels: int, kernel: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.kernel = kernel
+        self.norm_in = MaskedBatchNorm(channels)
+        self.conv = nn.Linear(channels * kernel, channels)
+        self.norm_out = MaskedBatchNorm(channels)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C), (B, N, 1, 1) -> (B, N, T, C)."""
+        t = x.shape[2]
+        x = torch.relu(self.norm_in(x, mask))
+        half = self.kernel // 2
+        padded = nn.functional.pad(x, (0, 0, half, half))  # (B, N, T + K - 1, C)
+        windows = torch.cat([padded[:, :, k : k + t] for k in range(self.kernel)], -1)
+        return self.dropout(self.norm_out(self.conv(windows), mask))  # (B, N, T, C)
+
+
+class GraphConvBlock(nn.Module):
+    """Spatial graph convolution, temporal convolution, residual connection, ReLU."""
+
+    def __init__(self, in_channels: int, out_channels: int, config: GripConfig) -> None:
+        super().__init__()
+        self.spatial = GraphConvolution(in_channels, out_channels, config.num_hops)
+        self.temporal = TemporalConvolution(out_channels, config.temporal_kernel)
+        self.project = None if in_channels == out_channels else nn.Linear(in_channels, out_channels)
+        self.project_norm = None if self.project is None else MaskedBatchNorm(out_channels)
+
+    def forward(self, x: torch.Tensor, graph: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C_in), (B, K, N, N), (B, N, 1, 1) -> (B, N, T, C_out)."""
+        residual = x if self.project is None else self.project_norm(self.project(x), mask)
+        x = self.temporal(self.spatial(x, graph), mask)
+        return torch.relu(x + residual)
+
+
+class Seq2SeqDecoder(nn.Module):
+    """Per agent: a GRU encodes the graph features, a GRU decodes displacements one at a time.
+
+    Each step's output is added to its input (the previous displacement), so the decoder
+    learns a change of velocity; its first input is the last observed displacement.
+    """
+
+    def __init__(self, config: GripConfig) -> None:
+        super().__init__()
+        self.encoder = nn.GRU(config.channels, config.hidden, config.gru_layers, batch_first=True)
+        self.decoder = nn.GRU(2, config.hidden, config.gru_layers, batch_first=True)
+        self.dropout = nn.Dropout(config.dropout)
+        self.output = nn.Linear(config.hidden, 2)
+
+    def forward(self, features: torch.Tensor, last_step: torch.Tensor, steps: int) -> torch.Tensor:
+        """(R, T, C), (R, 2) -> (R, S, 2) future displacements."""
+        _, state = self.encoder(features)  # (layers, R, hidden)
+        step = last_step[:, None]  # (R, 1, 2)
+        out = []
+        for _ in range(steps):
+            decoded, state = self.decoder(step, state)  # (R, 1, hidden)
+            step = self.output(self.dropout(decoded)) + step  # (R, 1, 2)
+            out.append(step)
+        return torch.cat(out, dim=1)  # (R, S, 2)
+
+
+class Grip(nn.Module):
+    """GRIP++ on scene tensors: (history, history_mask, category) -> future x, y."""
+
+    def __init__(self, config: GripConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or GripConfig()
+        self.input_norm = MaskedBatchNorm(config.in_channels)
+        widths = [config.in_channels] + [config.channels] * config.num_blocks
+        pairs = zip(widths[:-1], widths[1:], strict=True)
+        self.blocks = nn.ModuleList(GraphConvBlock(c_in, c_out, config) for c_in, c_out in pairs)
+        if config.published:
+            # GRIP++'s trainable graph: added to the fixed one, indexed by slot, starts at ones.
+            shape = (config.num_hops, config.max_agents, config.max_agents)
+        else:
+            # A weight per hop scaling the fixed graph: local and independent of slot order.
+            shape = (config.num_hops, 1, 1)
+        self.edge_importance = nn.ParameterList(
+            nn.Parameter(torch.ones(shape)) for _ in self.blocks
+        )
+        self.category_embedding = (
+            None
+            if config.published
+            else nn.Embedding(max(CATEGORIES) + 1, config.category_embedding)
+        )
+        self.decoders = nn.ModuleList(Seq2SeqDecoder(config) for _ in range(config.num_decoders))
+        if not config.published:
+            # Start exactly at constant velocity: the decoders learn corrections to it.
+            for decoder in self.decoders:
+                nn.init.zeros_(decoder.output.weight)
+                nn.init.zeros_(decoder.output.bias)
+
+    def features(
+        self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, N, T, F), (B, N, T) bool, (B, N) int -> (B, N, T, C_in) model inputs."""
+        step = displacement_features(history, history_mask)  # (B, N, T, 2)
+        present = history_mask.unsqueeze(-1).to(history.dtype)  # (B, N, T, 1)
+        # Wrapped, since rotations may leave it anywhere; ignored at missing frames.
+        heading = torch.remainder(history[..., HEADING : HEADING + 1] + math.pi, 2 * math.pi)
+        heading = (heading - math.pi) * present  # (B, N, T, 1)
+        if self.config.published:
+            parts = [step, heading, present]
+        else:
+            embedded = self.category_embedding(category)  # (B, N, E)
+            parts = [
+                step,
+                torch.cos(heading) * present,
+                torch.sin(heading) * present,
+                present,
+                history[..., LENGTH : WIDTH + 1] * present,
+                embedded[:, :, None].expand(-1, -1, history.shape[2], -1),
+            ]
+        return torch.cat(parts, dim=-1)  # (B, N, T, C_in)
+
+    def forward(
+        self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, N, 6, 6) float, (B, N, 6) bool, (B, N) int -> (B, N, 6, 2) future x, y.
+
+        Agents absent at the last history frame are not scored and stay at their last
+        observed position; padded slots predict zeros.
+        """
+        b, n = history.shape[:2]
+        if history.shape[2:] != (HISTORY_STEPS, NUM_FEATURES) or history_mask.shape != (
+            b,
+            n,
+            HISTORY_STEPS,
+        ):
+            raise ValueError(
+                f"Grip: expected history (B, N, {HISTORY_STEPS}, {NUM_FEATURES}) and "
+                f"history_mask (B, N, {HISTORY_STEPS}), got {tuple(history.shape)} and "
+                f"{tuple(history_mask.shape)}"
+            )
+        if self.config.published and n > self.config.max_agents:
+            raise ValueError(
+                f"Grip: {n} agent slots exceed the trainable graph's {self.config.max_agents}; "
+                "compact the batch or raise GripConfig.max_agents"
+            )
+        history_mask = history_mask.bool()
+        real = history_mask.any(dim=2)  # (B, N)
+        present = history_mask[:, :, -1]  # (B, N)
+        mask = real[:, :, None, None].to(history.dtype)  # (B, N, 1, 1)
+        pair = (real[:, :, None] & real[:, None, :]).to(history.dtype)[:, None]  # (B, 1, N, N)
+
+        fixed = neighbour_graph(
+            history[:, :, -1, :2],
+            present,
+            real,
+            self.config.neighbour_distance,
+            self.config.max_hop,
+        )  # (B, K, N, N)
+        x = self.input_norm(self.features(history, history_mask, category), mask)
+        for block, importance in zip(self.blocks, self.edge_importance, strict=True):
+            if self.config.published:
+                graph = (fixed + importance[:, :n, :n]) * pair  # (B, K, N, N)
+            else:
+                graph = fixed * importance  # (B, K, N, N)
+            x = block(x, graph, mask)  # (B, N, T, C)
+
+        last_xy, velocity = last_position_and_velocity(history, history_mask)  # (B, N, 2) x2
+        if self.config.published:
+            start = displacement_features(history, history_mask)[:, :, -1]  # (B, N, 2)
+        else:
+            start = velocity
+        # Decode only agents present at the last frame, the ones scored (as published).
+        encoded = x[present]  # (R, T, C)
+        steps = torch.stack(
+            [decoder(encoded, start[present], FUTURE_STEPS) for decoder in self.decoders]
+        ).mean(dim=0)  # (R, S, 2)
+
+        last_xy = last_xy[:, :, None]  # (B, N, 1, 2)
+        future = history.new_zeros(b, n, FUTURE_STEPS, 2)
+        future[present] = steps.cumsum(dim=1)
+        return (future + last_xy) * real[:, :, None, None].to(history.dtype)  # (B, N, S, 2)
+
+
+class GripPredictor(LearnedPredictor):
+    """GRIP++ behind the predictor interface; ``load()`` gives the shipped ApolloScape weights."""
+
+    name = "grip"
+    model_class = Grip
+    config_class = GripConfig
