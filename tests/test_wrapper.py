@@ -16,7 +16,7 @@ from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from s2t_gym.data.apolloscape import make_windows
-from s2t_gym.data.highway import make_highway_env, record_episode
+from s2t_gym.data.highway import SCENARIOS, make_highway_env, record_episode
 from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import make_predictor
@@ -65,6 +65,20 @@ def test_spaces_are_finite_2d_float32_and_hold_every_observation() -> None:
         assert np.array_equal(rows, info["predicted_vehicle_id"] >= 0)
         assert np.all(observation["predicted_future"][~rows] == 0)
         observation, _, terminated, truncated, info = env.step(IDLE)
+        if terminated or truncated:
+            break
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_every_scenario_gives_observations_inside_the_space(scenario: str) -> None:
+    env = PredictiveFeatureWrapper(make_highway_env(scenario), num_vehicles=4)
+    observation, _ = env.reset(seed=0)
+    inner = env.env.observation_space
+    for _ in range(8):
+        assert env.observation_space.contains(observation)
+        assert observation["observation"].shape == inner.shape  # Kinematics: (vehicles, features)
+        assert observation["predicted_mask"].sum() >= 1
+        observation, _, terminated, truncated, _ = env.step(IDLE)
         if terminated or truncated:
             break
 
