@@ -15,7 +15,9 @@ each seed on highway-fast-v0 at 2 Hz decisions (``make_highway_env``), then driv
 
 Reported per feature set: mean return, collision rate and episode length of the trained
 agents, mean and standard deviation across seeds (each seed's value is its mean over the
-evaluation episodes); and the always-IDLE driver on the same episodes for reference.
+evaluation episodes); and the always-IDLE driver on the same episodes for reference. The
+JSON also counts each run's evaluation actions (LANE_LEFT, IDLE, LANE_RIGHT, FASTER,
+SLOWER), which tells a policy that learned to drive from one that repeats an action.
 ``--short`` (2 seeds, 1024 steps, 3 episodes) runs in minutes, as a smoke test of the
 pipeline; its numbers say nothing about whether forecasts help.
 """
@@ -65,11 +67,14 @@ def make_env(features: str) -> gym.Env:
 def drive(env: gym.Env, policy: Any, episodes: int) -> dict[str, float]:
     """Mean return, collision rate and length over the held-out evaluation episodes."""
     returns, crashes, lengths = [], [], []
+    actions = [0] * int(env.action_space.n)
     for episode in range(episodes):
         observation, info = env.reset(seed=EVAL_SEED + episode)
         total, steps, done = 0.0, 0, False
         while not done:
-            observation, reward, terminated, truncated, info = env.step(policy(observation))
+            action = policy(observation)
+            actions[action] += 1
+            observation, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             steps += 1
             done = terminated or truncated
@@ -80,6 +85,7 @@ def drive(env: gym.Env, policy: Any, episodes: int) -> dict[str, float]:
         "return": statistics.fmean(returns),
         "collision_rate": statistics.fmean(crashes),
         "episode_length": statistics.fmean(lengths),
+        "action_counts": actions,
     }
 
 

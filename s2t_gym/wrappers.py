@@ -53,8 +53,10 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
 
     | key              | shape    | content                                                  |
     |------------------|----------|----------------------------------------------------------|
-    | observation      | as env's | the wrapped env's observation, infinite bounds replaced  |
-    |                  |          | by +-``observation_bound`` and values clipped to them    |
+    | observation      | (R, C)   | the wrapped env's observation (Kinematics: vehicles x    |
+    |                  |          | features; a flat vector as (1, n), more axes folded into |
+    |                  |          | C), infinite bounds replaced by +-``observation_bound``  |
+    |                  |          | and values clipped to them                               |
     | predicted_future | (K, 12)  | x0 y0 x1 y1 .. x5 y5: each vehicle's predicted position  |
     |                  |          | 0.5, 1.0, .. 3.0 s ahead, in the ego frame now (origin   |
     |                  |          | the ego, x along its heading, y 90 degrees from x toward |
@@ -158,7 +160,9 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         bound = float(observation_bound)
         self._inner_low = np.where(np.isfinite(inner.low), inner.low, -bound).astype(np.float32)
         self._inner_high = np.where(np.isfinite(inner.high), inner.high, bound).astype(np.float32)
-        self._inner_shape = inner.shape if len(inner.shape) >= 2 else (1, int(np.prod(inner.shape)))
+        # 2-D for every observation type: (1, n) for a flat vector, (rows, rest) beyond 2-D.
+        rows = inner.shape[0] if len(inner.shape) >= 2 else 1
+        self._inner_shape = (rows, int(np.prod(inner.shape)) // rows)
         limit = 2.0 * self.max_distance / self.unit
         self.observation_space = spaces.Dict(
             {

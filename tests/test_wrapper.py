@@ -83,6 +83,17 @@ def test_every_scenario_gives_observations_inside_the_space(scenario: str) -> No
             break
 
 
+def test_an_observation_with_more_axes_is_folded_to_2d() -> None:
+    config = {"observation": {"type": "TimeToCollision", "horizon": 10}}
+    env = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0", config=config))
+    speeds, lanes, horizon = env.env.observation_space.shape
+    observation, _ = env.reset(seed=0)
+    assert observation["observation"].shape == (speeds, lanes * horizon)
+    assert env.observation_space.contains(observation)
+    raw = env.env.unwrapped.observation_type.observe()
+    np.testing.assert_array_equal(observation["observation"], raw.reshape(speeds, -1))
+
+
 def test_features_are_cv_futures_in_the_ego_frame() -> None:
     # The same seed and ego actions give the same traffic as a recording with the idle ego.
     sequence = record_episode("highway-fast-v0", seed=2, ego_policy="idle", max_frames=9)
