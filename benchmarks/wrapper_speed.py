@@ -1,13 +1,16 @@
 """Cost of PredictiveFeatureWrapper over the bare highway-env step, per predictor.
 
-    python benchmarks/wrapper_speed.py [--predictors cv s2tnet] [--episodes 6] [--json OUT]
+    python benchmarks/wrapper_speed.py [--predictors cv s2tnet] [--episodes 6] [--untrained]
+                                       [--json OUT]
 
 The wrapped env's own highway-env step is timed inside each wrapped step (a timing layer
 between the two), so the overhead (wrapped step / bare step - 1, on total time) compares
 the very same simulated traffic, and the machine's load hits both sides alike. A second
 bare env stepping in lockstep gives the same ratio from medians as a cross-check. The env
 runs at the 2 Hz frames the wrapper needs (simulation_frequency 10); the ego drives with
-the "headway" policy. Goal for ``cv``: <= 10 %.
+the "headway" policy. Goal for ``cv``: <= 10 %. A learned predictor needs its weights;
+with ``--untrained`` one without shipped weights is timed with freshly initialised ones
+(the same computation, meaningless forecasts), labelled so.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from machine import machine
 
 from s2t_gym.cli import write_json_atomic
 from s2t_gym.data.highway import ego_action, make_highway_env
-from s2t_gym.predictors import registered_predictors
+from s2t_gym.predictors import Predictor, make_predictor, predictor_class
 from s2t_gym.wrappers import PredictiveFeatureWrapper
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "wrapper_speed.json"
@@ -42,7 +45,7 @@ class StepTimer(gym.Wrapper):
         return result
 
 
-def lockstep(predictor: str, scenario: str, episodes: int) -> dict[str, float]:
+def lockstep(predictor: Predictor, scenario: str, episodes: int) -> dict[str, float]:
     """Step times of the wrapped env, of its own inner env, and of a bare twin."""
     import torch
 
@@ -82,6 +85,7 @@ def main() -> None:
     parser.add_argument("--predictors", nargs="+", default=["cv", "s2tnet"])
     parser.add_argument("--scenario", default="highway-fast-v0")
     parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--untrained", action="store_true", help="time missing weights fresh")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
 
@@ -89,18 +93,26 @@ def main() -> None:
 
     rows = {}
     for name in args.predictors:
-        if name not in registered_predictors():
-            print(f"{name}: not registered here, skipped")
+        label = name
+        try:
+            predictor = make_predictor(name)
+        except FileNotFoundError as error:
+            if not args.untrained:
+                print(f"{name}: skipped ({str(error).splitlines()[0]})")
+                continue
+            predictor, label = predictor_class(name)(), f"{name} (untrained)"
+        except ValueError as error:
+            print(f"{name}: skipped ({str(error).splitlines()[0]})")
             continue
-        rows[name] = lockstep(name, args.scenario, args.episodes)
+        rows[label] = lockstep(predictor, args.scenario, args.episodes)
     print(f"{args.scenario}, {args.episodes} episodes in lockstep, medians; {machine()}")
     print(
-        f"{'predictor':<10} {'steps':>6} {'bare ms':>8} {'wrapped ms':>11} {'wrapper ms':>11} "
+        f"{'predictor':<20} {'steps':>6} {'bare ms':>8} {'wrapped ms':>11} {'wrapper ms':>11} "
         f"{'overhead':>9} {'vs twin':>8}"
     )
     for name, row in rows.items():
         print(
-            f"{name:<10} {row['steps']:>6} {row['bare_step_ms']:>8.2f} "
+            f"{name:<20} {row['steps']:>6} {row['bare_step_ms']:>8.2f} "
             f"{row['wrapped_step_ms']:>11.2f} {row['wrapper_ms_per_step']:>11.3f} "
             f"{row['overhead_percent']:>8.1f}% {row['overhead_percent_vs_twin_medians']:>7.1f}%"
         )
