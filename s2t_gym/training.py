@@ -47,6 +47,7 @@ logger = logging.getLogger(__name__)
 
 LOSSES = ("l2", "mse", "l1")
 TARGETS = ("positions", "displacements")
+SCHEDULES = ("noam", "constant")
 # Metric category of each object type: 1, 2 vehicle; 3 pedestrian; 4 bicycle; 5 not scored.
 _METRIC_CATEGORY = {1: "v", 2: "v", 3: "p", 4: "b"}
 
@@ -65,6 +66,10 @@ class TrainConfig:
     rotate: bool = True
     warmup: int = 5000
     lr_scale: float = 1.0
+    schedule: str = "noam"
+    """"noam" (the paper's warm-up then 1/sqrt decay) or "constant" (``lr``, GRIP++'s)."""
+    lr: float = 1e-3
+    """The rate of the "constant" schedule."""
     decay_steps: int = 0
     """Linear decay of the learning rate to zero over the last ``decay_steps`` steps."""
     ema_decay: float = 0.0
@@ -80,6 +85,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.loss: expected one of {LOSSES}, got {self.loss!r}")
         if self.target not in TARGETS:
             raise ValueError(f"TrainConfig.target: expected one of {TARGETS}, got {self.target!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(
+                f"TrainConfig.schedule: expected one of {SCHEDULES}, got {self.schedule!r}"
+            )
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(
@@ -92,9 +101,13 @@ class TrainConfig:
 
 
 def noam_rate(step: int, config: TrainConfig, d_model: int) -> float:
-    """The paper's rate d^-0.5 min(s^-0.5, s w^-1.5) at 0-based ``step``, then the decay."""
+    """The paper's rate d^-0.5 min(s^-0.5, s w^-1.5) at 0-based ``step`` (or the constant
+    ``lr``), then the decay."""
     s = step + 1
-    rate = config.lr_scale * d_model**-0.5 * min(s**-0.5, s * config.warmup**-1.5)
+    if config.schedule == "constant":
+        rate = config.lr
+    else:
+        rate = config.lr_scale * d_model**-0.5 * min(s**-0.5, s * config.warmup**-1.5)
     if config.decay_steps and step >= config.steps - config.decay_steps:
         rate *= max(config.steps - step, 0) / config.decay_steps
     return rate
@@ -240,7 +253,8 @@ def train(
     The resumable training state goes to ``<out>.state.pt`` every ``checkpoint_every`` steps;
     ``resume=True`` continues from it (an error if its configs differ from these). Stops
     after ``config.steps`` steps or ``minutes`` of wall-clock time, whichever comes first.
-    Returns a summary: step reached, best validation scores, seconds spent.
+    Returns a summary: step reached, best validation scores, seconds spent, and this
+    process's trained ``model`` (the nn.Module).
     """
     config = config or TrainConfig()
     cls = predictor_class(predictor_name)
@@ -262,7 +276,9 @@ def train(
     step = 0
     if resume and state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=True)
-        changed = _differences(state["train_config"], dataclasses.asdict(config), ("steps",))
+        # Fields added to TrainConfig after a run started take their defaults there.
+        saved = {**dataclasses.asdict(TrainConfig()), **state["train_config"]}
+        changed = _differences(saved, dataclasses.asdict(config), ("steps",))
         changed += _differences(state["config"], dataclasses.asdict(model_config), ())
         if state["predictor"] != cls.name or changed:
             raise ValueError(f"{state_path}: cannot resume, the run's settings differ: {changed}")
@@ -340,6 +356,9 @@ def train(
             with torch.no_grad():
                 for average, current in zip(ema.parameters(), model.parameters(), strict=True):
                     average.lerp_(current, 1.0 - config.ema_decay)
+                # Buffers (batch-norm statistics) are not averaged: take the current ones.
+                for average, current in zip(ema.buffers(), model.buffers(), strict=True):
+                    average.copy_(current)
         step += 1
         loss_value = float(loss.detach())
         if writer is not None:
@@ -382,7 +401,7 @@ def train(
             writer.close()
     if distributed:
         dist.barrier()
-    summary.update(step=step, loss=loss_value, seconds=time.monotonic() - started)
+    summary.update(step=step, loss=loss_value, seconds=time.monotonic() - started, model=model)
     return summary
 
 
@@ -421,6 +440,8 @@ _HELP = {
     "rotate": "random rotation of every scene",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
+    "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",
+    "lr": "learning rate of the constant schedule",
     "decay_steps": "linear decay of the rate to zero over the last N steps",
     "ema_decay": "moving average of the weights that is validated and saved (0: off)",
     "grad_clip": "clip the gradient norm (0: off)",

@@ -86,7 +86,7 @@ class LearnedPredictor(Predictor):
     model_class: ClassVar[type[nn.Module]]
     config_class: ClassVar[type]
     default_test_rotations: ClassVar[int] = 1
-    max_batch: ClassVar[int] = 256
+    max_batch: ClassVar[int] = 128
 
     def __init__(
         self,
@@ -106,14 +106,19 @@ class LearnedPredictor(Predictor):
     def predict_tensors(
         self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
     ) -> torch.Tensor:
-        """Torch-level prediction (B, N, 6, 2), averaged over the test-time rotations."""
-        total = torch.zeros(*history.shape[:2], 6, 2)
-        for k in range(self.test_rotations):
-            angle = torch.full((history.shape[0],), 2 * math.pi * k / self.test_rotations)
-            turned = rotate_history(history, angle) if k else history
-            prediction = self.model(turned, history_mask, category)  # (B, N, 6, 2)
-            total += rotate_xy(prediction, -angle[:, None, None]) if k else prediction
-        return total / self.test_rotations
+        """Torch-level prediction (B, N, 6, 2), averaged over the test-time rotations.
+
+        The rotated copies go through the model as one batch of R * B scenes: one pass of
+        R-times larger tensors costs far less than R passes at small batch sizes.
+        """
+        r, b = self.test_rotations, history.shape[0]
+        if r == 1:
+            return self.model(history, history_mask, category)
+        angle = (2 * math.pi / r) * torch.arange(r, device=history.device).repeat_interleave(b)
+        turned = rotate_history(history.repeat(r, 1, 1, 1), angle)  # (R*B, N, T, F)
+        prediction = self.model(turned, history_mask.repeat(r, 1, 1), category.repeat(r, 1))
+        back = rotate_xy(prediction, -angle[:, None, None])  # (R*B, N, 6, 2)
+        return back.unflatten(0, (r, b)).mean(dim=0)
 
     def predict_batch(
         self, history: np.ndarray, history_mask: np.ndarray, category: np.ndarray

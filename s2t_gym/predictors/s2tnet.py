@@ -24,6 +24,7 @@ to predict, F input features.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -68,6 +69,13 @@ class S2TNetConfig:
     position_scale: float = 20.0
     velocity_scale: float = 2.0
     residual_to_cv: bool = True
+    speed_relative: bool = True
+    """The generator's correction has a part proportional to the agent's CV speed, so that
+    "slow down by a tenth" is one weight for every speed."""
+    agent_frame: bool = True
+    """Decode in each agent's own frame (x along its motion): corrections become turning and
+    speeding up, the same in every direction. The encoder also gets the agent's own history
+    in that frame."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
@@ -133,6 +141,25 @@ def history_features(
     return torch.cat(parts, dim=-1) * observed
 
 
+def agent_frame(cv: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """(M, 2) unit x axis of each agent's frame: its CV direction, its heading when slow."""
+    speed = cv.norm(dim=-1, keepdim=True)  # (M, 1)
+    facing = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+    return torch.where(speed > 0.2, cv / speed.clamp(min=1e-6), facing)
+
+
+def to_agent(v: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
+    """Scene-frame vectors (M, ..., 2) in the agent frames of x ``axis`` (M, 2)."""
+    ux, uy = (axis[:, 0], axis[:, 1]) if v.dim() == 2 else (axis[:, None, 0], axis[:, None, 1])
+    return torch.stack([v[..., 0] * ux + v[..., 1] * uy, v[..., 1] * ux - v[..., 0] * uy], -1)
+
+
+def to_scene(v: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
+    """Agent-frame vectors (M, ..., 2) back in the scene frame; inverse of ``to_agent``."""
+    ux, uy = (axis[:, 0], axis[:, 1]) if v.dim() == 2 else (axis[:, None, 0], axis[:, None, 1])
+    return torch.stack([v[..., 0] * ux - v[..., 1] * uy, v[..., 0] * uy + v[..., 1] * ux], -1)
+
+
 def constant_velocity(
     history: torch.Tensor, history_mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -179,9 +206,45 @@ class MultiHeadAttention(nn.Module):
         else:
             q = F.linear(x, self.qkv.weight[:c], self.qkv.bias[:c])
             k, v = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:]).chunk(2, dim=-1)
-        q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in (q, k, v))
+        q, k, v = (self._heads(t) for t in (q, k, v))
+        return self._attend(q, k, v, mask, causal)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (S, L, C) -> (S, H, L, C/H)
+
+    def _attend(
+        self,
+        q: torch.Tensor,
+        k: torch.Tensor,
+        v: torch.Tensor,
+        mask: torch.Tensor | None,
+        causal: bool = False,
+    ) -> torch.Tensor:
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
         return self.out(y.transpose(1, 2).flatten(2))  # (S, H, L, C/H) -> (S, L, C)
+
+    def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Causal self-attention of one new position (S, 1, C) over the cached earlier ones."""
+        q, k, v = (self._heads(t) for t in self.qkv(x).chunk(3, dim=-1))  # (S, H, 1, C/H)
+        if "k" in cache:
+            k, v = torch.cat([cache["k"], k], dim=2), torch.cat([cache["v"], v], dim=2)
+        cache["k"], cache["v"] = k, v
+        return self._attend(q, k, v, None)
+
+    def step_memory(
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor,
+        mask: torch.Tensor,
+        cache: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """Attention of (S, 1, C) over a fixed memory whose projections are computed once."""
+        c = x.shape[-1]
+        if "memory_k" not in cache:
+            k, v = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:]).chunk(2, dim=-1)
+            cache["memory_k"], cache["memory_v"] = self._heads(k), self._heads(v)
+        q = self._heads(F.linear(x, self.qkv.weight[:c], self.qkv.bias[:c]))
+        return self._attend(q, cache["memory_k"], cache["memory_v"], mask)
 
 
 class SpatialSelfAttention(nn.Module):
@@ -230,6 +293,16 @@ class SeparableConvolution(nn.Module):
         y = self.depthwise(F.pad(x.transpose(1, 2), self.padding)).transpose(1, 2)  # (S, L, C)
         return self.project(F.relu(self.expand(y)))
 
+    def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The causal convolution's output at one new position (S, 1, C), from cached inputs."""
+        k = self.depthwise.kernel_size[0]
+        earlier = cache.get("conv", x.new_zeros(x.shape[0], k - 1, x.shape[2]))
+        window = torch.cat([earlier, x], dim=1)[:, -k:]  # (S, K, C), zeros before the start
+        cache["conv"] = window[:, 1:]
+        weight = self.depthwise.weight[:, 0, :].t()  # (K, C)
+        y = (window * weight).sum(dim=1, keepdim=True) + self.depthwise.bias  # (S, 1, C)
+        return self.project(F.relu(self.expand(y)))
+
 
 class FeedForward(nn.Module):
     """The vanilla Transformer's position-wise feed-forward block (Table 2's FC)."""
@@ -241,6 +314,9 @@ class FeedForward(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.project(F.relu(self.expand(x)))
+
+    def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self(x)
 
 
 def _sublayer(config: S2TNetConfig, causal: bool) -> nn.Module:
@@ -303,20 +379,38 @@ class TemporalDecoderLayer(nn.Module):
         y = self.norms[1](y + self.dropout(self.cross_attention(y, memory, key_mask)))
         return self.norms[2](y + self.dropout(self.sublayer(y)))
 
+    def step(
+        self,
+        y: torch.Tensor,
+        memory: torch.Tensor,
+        key_mask: torch.Tensor,
+        cache: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """``forward``'s output at one new position (M, 1, C), the earlier ones in ``cache``."""
+        y = self.norms[0](y + self.dropout(self.self_attention.step(y, cache)))
+        attended = self.cross_attention.step_memory(y, memory, key_mask, cache)
+        y = self.norms[1](y + self.dropout(attended))
+        return self.norms[2](y + self.dropout(self.sublayer.step(y, cache)))
+
 
 class TrajectoryGenerator(nn.Module):
-    """Linear map of decoder states to a (scaled) step correction; zero at initialisation."""
+    """Linear map of decoder states to a step correction (m); zero at initialisation."""
 
     def __init__(self, config: S2TNetConfig) -> None:
         super().__init__()
-        self.linear = nn.Linear(config.d_model, 2)
+        self.scale = config.velocity_scale
+        self.speed_relative = config.speed_relative
+        self.linear = nn.Linear(config.d_model, 4 if config.speed_relative else 2)
         if config.residual_to_cv:
             nn.init.zeros_(self.linear.weight)
             nn.init.zeros_(self.linear.bias)
 
-    def forward(self, y: torch.Tensor) -> torch.Tensor:
-        """(M, L, C) -> (M, L, 2)."""
-        return self.linear(y)
+    def forward(self, y: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """(M, L, C) states and (M, 1, 1) CV speed (m per step) -> (M, L, 2) correction."""
+        out = self.linear(y)
+        if not self.speed_relative:
+            return out * self.scale
+        return out[..., :2] * self.scale + out[..., 2:] * speed
 
 
 @contextmanager
@@ -342,6 +436,7 @@ class S2TNet(nn.Module):
         c = config.d_model
         self.embedding = nn.Linear(config.num_features, c)
         self.decoder_embedding = nn.Linear(4, c)
+        self.agent_embedding = nn.Linear(5, c) if config.agent_frame else None
         self.register_buffer(
             "positional", sinusoid_encoding(HISTORY_STEPS + FUTURE_STEPS, c), persistent=False
         )
@@ -372,9 +467,14 @@ class S2TNet(nn.Module):
         return mask
 
     def encode(
-        self, history: torch.Tensor, history_mask: torch.Tensor, index: tuple[torch.Tensor, ...]
+        self,
+        history: torch.Tensor,
+        history_mask: torch.Tensor,
+        index: tuple[torch.Tensor, ...],
+        axis: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Encoder output (M, T, C) and observed-frame mask (M, 1, 1, T) of agents ``index``."""
+        """Encoder output (M, T, C) and observed-frame mask (M, 1, 1, T) of agents ``index``,
+        whose frames have x ``axis`` (M, 2)."""
         x = self.embedding(history_features(history, history_mask, self.config))  # (B, N, T, C)
         x = self.dropout(x + self.positional[:HISTORY_STEPS])
         if len(self.spatio_temporal):
@@ -383,27 +483,75 @@ class S2TNet(nn.Module):
                 x = layer(x, mask)
         memory = x[index]  # (M, T, C)
         key_mask = history_mask[index][:, None, None, :]  # (M, 1, 1, T)
+        if self.agent_embedding is not None:
+            own = history_features(
+                history[index][:, None],
+                history_mask[index][:, None],
+                dataclasses.replace(self.config, features="coordinates"),
+            )
+            own = own[:, 0]  # (M, T, 5): x, y, velocity, observed; made relative below
+            last = own[:, -1:, :2]
+            relative = (own[..., :2] - last) * own[..., 4:]
+            local = torch.cat(
+                [to_agent(relative, axis), to_agent(own[..., 2:4], axis), own[..., 4:]], dim=-1
+            )
+            memory = memory + self.agent_embedding(local)
         for layer in self.temporal_encoder:
             memory = layer(memory, key_mask)
         return memory, key_mask
 
     def decode(
-        self, memory: torch.Tensor, key_mask: torch.Tensor, steps: torch.Tensor, cv: torch.Tensor
+        self,
+        memory: torch.Tensor,
+        key_mask: torch.Tensor,
+        steps: torch.Tensor,
+        cv: torch.Tensor,
+        axis: torch.Tensor,
     ) -> torch.Tensor:
-        """Step corrections (M, L, 2) from the previous steps (M, L, 2) and CV velocity (M, 2)."""
+        """Step corrections (M, L, 2) from the previous steps (M, L, 2) and CV velocity (M, 2);
+        inputs and outputs in the scene frame, the work in the agent frames of x ``axis``."""
         scale = self.config.velocity_scale
+        steps, cv = to_agent(steps, axis), to_agent(cv, axis)
         inputs = torch.cat([steps, cv[:, None].expand_as(steps)], dim=-1) / scale  # (M, L, 4)
         length = steps.shape[1]
         positional = self.positional[HISTORY_STEPS : HISTORY_STEPS + length]
         y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
         for layer in self.decoder:
             y = layer(y, memory, key_mask)
-        return self.generator(y) * scale
+        return to_scene(self.generator(y, cv.norm(dim=-1)[:, None, None]), axis)
+
+    def decode_step(
+        self,
+        memory: torch.Tensor,
+        key_mask: torch.Tensor,
+        step: torch.Tensor,
+        cv: torch.Tensor,
+        axis: torch.Tensor,
+        position: int,
+        caches: list[dict[str, torch.Tensor]],
+    ) -> torch.Tensor:
+        """``decode``'s correction (M, 2) at ``position`` from its input step (M, 2) alone.
+
+        The earlier positions live in ``caches`` (one dict per layer, filled in order), so
+        decoding 6 steps costs 6 positions, not 1 + 2 + ... + 6.
+        """
+        scale = self.config.velocity_scale
+        inputs = torch.cat([to_agent(step, axis), to_agent(cv, axis)], dim=-1)[:, None] / scale
+        positional = self.positional[HISTORY_STEPS + position]
+        y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
+        for layer, cache in zip(self.decoder, caches, strict=True):
+            y = layer.step(y, memory, key_mask, cache)
+        speed = cv.norm(dim=-1)[:, None, None]  # (M, 1, 1)
+        return to_scene(self.generator(y, speed)[:, 0], axis)
 
     def forward(
         self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
     ) -> torch.Tensor:
-        """(B, N, 6, 6) float, (B, N, 6) bool, (B, N) long -> (B, N, 6, 2) future x, y."""
+        """(B, N, 6, 6) float, (B, N, 6) bool, (B, N) long -> (B, N, 6, 2) future x, y.
+
+        ``category`` is part of the predictor protocol; the per-frame category in
+        ``history`` is what the model reads.
+        """
         b, n = history.shape[:2]
         if history.shape[2:] != (HISTORY_STEPS, 6) or history_mask.shape != (b, n, HISTORY_STEPS):
             raise ValueError(
@@ -416,8 +564,12 @@ class S2TNet(nn.Module):
         index = history_mask[:, :, -1].nonzero(as_tuple=True)  # agents to predict: (M,), (M,)
         if index[0].numel() == 0:
             return baseline
-        memory, key_mask = self.encode(history, history_mask, index)
         cv = velocity[index]  # (M, 2)
+        if self.config.agent_frame:
+            axis = agent_frame(cv, history[index][:, -1, HEADING])
+        else:
+            axis = torch.zeros_like(cv) + torch.tensor([1.0, 0.0])
+        memory, key_mask = self.encode(history, history_mask, index, axis)
         base = cv if self.config.residual_to_cv else torch.zeros_like(cv)
         # The first decoder input is the last observed step (CV where that is unknown).
         last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
@@ -429,12 +581,15 @@ class S2TNet(nn.Module):
             torch.set_grad_enabled(torch.is_grad_enabled() and not detached),
             _dropout(self, enabled=self.training and not detached),
         ):
-            for _ in range(FUTURE_STEPS):
-                correction = self.decode(memory, key_mask, steps, cv)[:, -1]  # (M, 2)
+            caches: list[dict[str, torch.Tensor]] = [{} for _ in self.decoder]
+            for position in range(FUTURE_STEPS):
+                correction = self.decode_step(
+                    memory, key_mask, steps[:, -1], cv, axis, position, caches
+                )  # (M, 2)
                 steps = torch.cat([steps, (base + correction)[:, None]], dim=1)
         if detached:
             # One parallel causal pass on the model's own rollout, with gradients.
-            steps = base[:, None] + self.decode(memory, key_mask, steps[:, :-1], cv)
+            steps = base[:, None] + self.decode(memory, key_mask, steps[:, :-1], cv, axis)
         else:
             steps = steps[:, 1:]  # (M, 6, 2)
         future = last_xy[index][:, None] + steps.cumsum(dim=1)  # (M, 6, 2)

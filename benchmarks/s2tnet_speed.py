@@ -1,0 +1,185 @@
+"""S2TNet speed on this machine: inference throughput and latency, FLOPs, training step.
+
+Usage: python benchmarks/s2tnet_speed.py [--data-dir DIR] [--checkpoint PT] [--json OUT]
+
+Windows are the held-out files' (``VALIDATION_FILES``, stride 1), padded per batch.
+Figures, each for 1 and for 4 test-time rotations (the shipped default):
+
+* throughput at batch 64 (windows per second over every held-out window);
+* latency at batch 1 (median milliseconds per window over 100 windows);
+* FLOPs per window (``torch.utils.flop_counter``) and the achieved fraction of the rate of a
+  1024 x 1024 float32 matmul measured in the same run;
+* one training step at batch 64 (forward with the detached rollout, backward, Adam).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
+
+from s2t_gym.cli import write_json_atomic  # noqa: E402
+from s2t_gym.data.apolloscape import load_windows, select_files  # noqa: E402
+from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
+from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
+from s2t_gym.training import TrainConfig, WindowSet, trajectory_loss  # noqa: E402
+
+DEFAULT_JSON = Path(__file__).parent / "results" / "s2tnet_speed.json"
+PUBLIC = {"windows_per_s_b64": 5.0, "ms_per_window_b1": 321.0, "train_step_s_b64": 9.5}
+
+
+def matmul_rate(repeats: int = 20) -> float:
+    """Best GFLOP/s of a 1024 x 1024 float32 matmul."""
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * 1024**3 / best / 1e9
+
+
+def batches(windows: WindowSet, size: int) -> list[dict[str, torch.Tensor]]:
+    order = np.argsort(windows.width, kind="stable")
+    return [windows.batch(order[i : i + size]) for i in range(0, order.size, size)]
+
+
+def throughput(predictor: S2TNetPredictor, data: list[dict[str, torch.Tensor]]) -> float:
+    count = sum(b["history"].shape[0] for b in data)
+    predictor.predict_tensors(data[0]["history"], data[0]["history_mask"], data[0]["category"])
+    start = time.perf_counter()
+    for b in data:
+        predictor.predict_tensors(b["history"], b["history_mask"], b["category"])
+    return count / (time.perf_counter() - start)
+
+
+def latency(predictor: S2TNetPredictor, windows: WindowSet, count: int = 100) -> float:
+    picks = np.linspace(0, windows.size - 1, count).astype(int)
+    times = []
+    for i in picks:
+        b = windows.batch(np.array([i]))
+        start = time.perf_counter()
+        predictor.predict_tensors(b["history"], b["history_mask"], b["category"])
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def flops_per_window(predictor: S2TNetPredictor, data: list[dict[str, torch.Tensor]]) -> float:
+    counter = FlopCounterMode(display=False)
+    count = 0
+    with counter:
+        for b in data:
+            predictor.predict_tensors(b["history"], b["history_mask"], b["category"])
+            count += b["history"].shape[0]
+    return counter.get_total_flops() / count
+
+
+def train_step(predictor: S2TNetPredictor, data: list[dict[str, torch.Tensor]]) -> float:
+    model = predictor.model
+    config = TrainConfig()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    times = []
+    for i, b in enumerate(data[:12]):
+        start = time.perf_counter()
+        model.train()
+        prediction = model(b["history"], b["history_mask"], b["category"])
+        loss = trajectory_loss(prediction, b, config, None)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if i >= 2:
+            times.append(time.perf_counter() - start)
+    model.eval()
+    return statistics.mean(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
+    parser.add_argument("--checkpoint", default=None, help="weights (default: shipped/untrained)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count())
+    parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    windows = WindowSet(load_windows(select_files(args.data_dir, VALIDATION_FILES)))
+    try:
+        base = S2TNetPredictor.load(args.checkpoint)
+    except FileNotFoundError:
+        base = S2TNetPredictor()
+    data64 = batches(windows, 64)
+    rate = matmul_rate()
+    results: dict[str, object] = {
+        "machine": machine(),
+        "date": datetime.date.today().isoformat(),
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "load_average": os.getloadavg()[0],
+        "windows": windows.size,
+        "parameters": sum(p.numel() for p in base.model.parameters()),
+        "matmul_gflops": rate,
+    }
+    with torch.inference_mode():
+        for rotations in (1, 4):
+            predictor = S2TNetPredictor(base.config, base.model, test_rotations=rotations)
+            speed = throughput(predictor, data64)
+            flops = flops_per_window(predictor, data64)
+            results[f"rotations_{rotations}"] = {
+                "windows_per_s_b64": speed,
+                "ms_per_window_b1": latency(predictor, windows),
+                "flops_per_window": flops,
+                "fraction_of_matmul_rate_b64": speed * flops / (rate * 1e9),
+            }
+    results["train_step_s_b64"] = train_step(base, data64)
+    rows = [
+        ("parameters", f"{results['parameters']:,}", "222,210 trained"),
+        ("1024^2 matmul GFLOP/s", f"{rate:.1f}", ""),
+    ]
+    for rotations in (1, 4):
+        r = results[f"rotations_{rotations}"]
+        rows += [
+            (
+                f"windows/s, batch 64, {rotations} rot.",
+                f"{r['windows_per_s_b64']:.1f}",
+                f"{PUBLIC['windows_per_s_b64']} ({r['windows_per_s_b64'] / 5.0:.0f}x)",
+            ),
+            (
+                f"ms/window, batch 1, {rotations} rot.",
+                f"{r['ms_per_window_b1']:.1f}",
+                f"{PUBLIC['ms_per_window_b1']:.0f}",
+            ),
+            (f"MFLOP/window, {rotations} rot.", f"{r['flops_per_window'] / 1e6:.1f}", "1670"),
+            (
+                f"fraction of matmul rate, {rotations} rot.",
+                f"{r['fraction_of_matmul_rate_b64']:.3f}",
+                "",
+            ),
+        ]
+    rows.append(
+        (
+            "train step s, batch 64",
+            f"{results['train_step_s_b64']:.2f}",
+            f"{PUBLIC['train_step_s_b64']}",
+        )
+    )
+    print("| measure | s2t_gym | public code |\n| --- | --- | --- |")
+    for name, ours, public in rows:
+        print(f"| {name} | {ours} | {public} |")
+    print(f"machine: {results['machine']}, load average {results['load_average']:.1f}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(args.json, results)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,273 @@
+"""S2TNet: shapes, masking of padding, permutation equivariance, causal decoding, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from s2t_gym.data.apolloscape import load_windows, select_files
+from s2t_gym.data.scenes import HEADING, SceneBatch
+from s2t_gym.predictors import learned, make_predictor, registered_predictors
+from s2t_gym.predictors.constant_velocity import ConstantVelocity
+from s2t_gym.predictors.s2tnet import (
+    S2TNet,
+    S2TNetConfig,
+    S2TNetPredictor,
+    agent_frame,
+    constant_velocity,
+)
+
+torch.set_num_threads(1)
+
+# The ablations of the paper's Table 2, as config changes from the full model (row 8).
+ABLATIONS = {
+    "1 no SS, no TCN": {"spatial_attention": False, "temporal_convolution": False},
+    "2 no SS": {"spatial_attention": False},
+    "3 no TCN": {"temporal_convolution": False},
+    "4 no TE": {"temporal_encoder": False},
+    "5 FC sub-layers": {"sublayer": "fc"},
+    "6 coordinates only": {"features": "coordinates"},
+    "7 15 m neighbours": {"neighbour_radius": 15.0},
+}
+
+
+@pytest.fixture(scope="module")
+def scenes(data_dir) -> SceneBatch:
+    """Eight real windows with three extra padding slots."""
+    windows = load_windows(select_files(data_dir, ["result_9048_1_frame.txt"]))
+    chosen = windows[np.arange(0, 24, 3)].compact()
+    return chosen.pad_agents(chosen.num_agents + 3)
+
+
+def random_model(**changes) -> S2TNet:
+    """An untrained model whose generator is not zero (so outputs depend on every input)."""
+    torch.manual_seed(0)
+    return S2TNet(S2TNetConfig(residual_to_cv=False, **changes)).eval()
+
+
+def inputs(batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return (
+        torch.from_numpy(batch.history.copy()),
+        torch.from_numpy(batch.history_mask.copy()),
+        torch.from_numpy(batch.category.copy()),
+    )
+
+
+def test_shapes_and_size(scenes):
+    model = S2TNet(S2TNetConfig())
+    with torch.no_grad():
+        out = model.eval()(*inputs(scenes))
+    assert out.shape == (scenes.batch_size, scenes.num_agents, 6, 2)
+    assert out.dtype == torch.float32
+    # The paper's model is small: d_model 32, 6 layers per stack.
+    assert 150_000 < sum(p.numel() for p in model.parameters()) < 250_000
+
+
+def test_untrained_model_is_constant_velocity(scenes):
+    predictor = S2TNetPredictor()
+    expected = ConstantVelocity().predict(scenes.observation())
+    np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
+
+
+def test_padded_slots_never_change_real_agents(scenes):
+    model = random_model()
+    history, mask, category = inputs(scenes)
+    with torch.no_grad():
+        reference = model(history, mask, category)
+        padded = ~torch.from_numpy(scenes.agent_mask)
+        history[padded] = torch.randn_like(history[padded]) * 100
+        category[padded] = 3
+        perturbed = model(history, mask, category)
+        compact = scenes.compact()
+        narrow = model(*inputs(compact))
+    real = torch.from_numpy(scenes.agent_mask)
+    assert torch.equal(perturbed[real], reference[real])
+    # Without the padding slots at all, the same predictions up to float rounding.
+    torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
+
+
+def test_unobserved_frames_are_ignored(scenes):
+    model = random_model()
+    history, mask, category = inputs(scenes)
+    with torch.no_grad():
+        reference = model(history, mask, category)
+        history[~mask] = 55.0
+        perturbed = model(history, mask, category)
+    assert torch.equal(perturbed, reference)
+
+
+def test_permuting_agent_slots_permutes_outputs(scenes):
+    model = random_model()
+    history, mask, category = inputs(scenes)
+    order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        reference = model(history, mask, category)
+        permuted = model(history[:, order], mask[:, order], category[:, order])
+    torch.testing.assert_close(permuted, reference[:, order], atol=1e-4, rtol=0)
+
+
+def _encoded(model: S2TNet, scenes: SceneBatch):
+    history, mask, _ = inputs(scenes)
+    index = mask[:, :, -1].nonzero(as_tuple=True)
+    _, velocity, _ = constant_velocity(history, mask)
+    axis = agent_frame(velocity[index], history[index][:, -1, HEADING])
+    memory, key_mask = model.encode(history, mask, index, axis)
+    return memory, key_mask, velocity[index], axis
+
+
+def test_decoder_is_causal(scenes):
+    model = random_model()
+    with torch.no_grad():
+        memory, key_mask, cv, axis = _encoded(model, scenes)
+        steps = torch.randn(cv.shape[0], 6, 2)
+        reference = model.decode(memory, key_mask, steps, cv, axis)
+        later = steps.clone()
+        later[:, 4:] += 3.0
+        changed = model.decode(memory, key_mask, later, cv, axis)
+    assert torch.equal(changed[:, :4], reference[:, :4])
+    assert not torch.allclose(changed[:, 4:], reference[:, 4:])
+
+
+def test_cached_step_decoding_equals_the_parallel_causal_pass(scenes):
+    """Inference decodes one position at a time from caches; training runs all positions at
+    once under the causal mask. Both give the same outputs."""
+    model = random_model()
+    with torch.no_grad():
+        memory, key_mask, cv, axis = _encoded(model, scenes)
+        caches = [{} for _ in model.decoder]
+        steps = cv[:, None] + 0.1
+        for position in range(6):
+            correction = model.decode_step(
+                memory, key_mask, steps[:, -1], cv, axis, position, caches
+            )
+            steps = torch.cat([steps, correction[:, None]], dim=1)
+        parallel = model.decode(memory, key_mask, steps[:, :-1], cv, axis)
+    torch.testing.assert_close(parallel, steps[:, 1:], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("sublayer", ["sc", "fc"])
+def test_training_pass_matches_inference_without_dropout(scenes, sublayer):
+    """With dropout off, the training forward (detached rollout, then one parallel pass with
+    gradients) predicts exactly what inference does."""
+    model = random_model(sublayer=sublayer, dropout=0.0)
+    with torch.no_grad():
+        inference = model.eval()(*inputs(scenes))
+    training = model.train()(*inputs(scenes))
+    assert training.requires_grad
+    torch.testing.assert_close(training.detach(), inference, atol=1e-4, rtol=0)
+
+
+def test_encoder_runs_once_per_prediction(scenes):
+    model = random_model()
+    calls = []
+    model.spatio_temporal[0].register_forward_hook(lambda *_: calls.append(1))
+    model.temporal_encoder[0].register_forward_hook(lambda *_: calls.append(2))
+    with torch.no_grad():
+        model(*inputs(scenes))
+    assert calls == [1, 2]
+
+
+@pytest.mark.parametrize("name", sorted(ABLATIONS))
+def test_ablation_configs_run_and_change_the_model(scenes, name):
+    config = S2TNetConfig(**ABLATIONS[name])
+    model = S2TNet(config).eval()
+    with torch.no_grad():
+        out = model(*inputs(scenes))
+    assert out.shape == (scenes.batch_size, scenes.num_agents, 6, 2)
+    assert torch.isfinite(out).all()
+    full = S2TNet(S2TNetConfig())
+    changed_structure = sum(p.numel() for p in model.parameters()) != sum(
+        p.numel() for p in full.parameters()
+    )
+    assert changed_structure or config.neighbour_radius > 0
+
+
+def test_neighbour_radius_cuts_far_agents_off(scenes):
+    """With a 15 m limit, an agent 1 km away cannot influence the others; without, it does."""
+    history, mask, category = inputs(scenes)
+    far = 1  # slot 1 of scene 0, moved far away and then changed
+    history[0, far, :, :2] += 1000.0
+    for radius, influences in ((15.0, False), (0.0, True)):
+        model = random_model(neighbour_radius=radius)
+        with torch.no_grad():
+            reference = model(history, mask, category)
+            changed = history.clone()
+            changed[0, far, :, 2:5] += 2.0
+            out = model(changed, mask, category)
+        others = torch.ones(scenes.num_agents, dtype=torch.bool)
+        others[far] = False
+        assert torch.equal(out[0, others], reference[0, others]) != influences
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="sublayer"):
+        S2TNetConfig(sublayer="conv")
+    with pytest.raises(ValueError, match="multiple of heads"):
+        S2TNetConfig(d_model=30, heads=4)
+    with pytest.raises(ValueError, match="history"):
+        S2TNet(S2TNetConfig())(torch.zeros(1, 2, 5, 6), torch.ones(1, 2, 5, dtype=torch.bool), None)
+
+
+def test_checkpoint_round_trip(tmp_path, scenes):
+    config = S2TNetConfig(features="coordinates", residual_to_cv=False)
+    torch.manual_seed(3)
+    predictor = S2TNetPredictor(config, test_rotations=2)
+    path = tmp_path / "model.pt"
+    predictor.save(path)
+    loaded = make_predictor("s2tnet", str(path))
+    assert loaded.config == config and loaded.test_rotations == 2
+    np.testing.assert_array_equal(
+        loaded.predict(scenes.observation()), predictor.predict(scenes.observation())
+    )
+    data = torch.load(path, weights_only=True)
+    assert data["predictor"] == "s2tnet" and data["config"] == dataclasses.asdict(config)
+
+
+def test_bad_checkpoints_are_clear_errors(tmp_path, monkeypatch):
+    assert "s2tnet" in registered_predictors()
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        S2TNetPredictor.load(tmp_path / "missing.pt")
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"predictor": "grip", "config": {}, "model": {}}, wrong)
+    with pytest.raises(ValueError, match="expected 's2tnet'"):
+        S2TNetPredictor.load(wrong)
+    unknown = tmp_path / "unknown.pt"
+    torch.save({"predictor": "s2tnet", "config": {"d_modle": 32}, "model": {}}, unknown)
+    with pytest.raises(ValueError, match="d_modle"):
+        S2TNetPredictor.load(unknown)
+    monkeypatch.setattr(learned, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="s2t-gym train --predictor s2tnet"):
+        S2TNetPredictor.load()
+
+
+def test_rotation_averaging_keeps_an_equivariant_model(scenes):
+    """Constant velocity turns with the scene, so averaging over rotations changes nothing."""
+    predictor = S2TNetPredictor(test_rotations=4)
+    expected = ConstantVelocity().predict(scenes.observation())
+    np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-3)
+
+
+def test_shipped_weights_beat_constant_velocity(data_dir):
+    """The packaged model beats constant velocity on a file of the validation split."""
+    if not S2TNetPredictor.shipped_weights().is_file():
+        pytest.fail(f"{S2TNetPredictor.shipped_weights()}: the shipped weights are missing")
+    from s2t_gym.data.splits import VALIDATION_FILES
+    from s2t_gym.metrics import DisplacementMetrics
+
+    windows = load_windows(select_files(data_dir, VALIDATION_FILES[:1]), stride=2)
+    scores = {}
+    for name in ("cv", "s2tnet"):
+        metrics = DisplacementMetrics()
+        prediction = make_predictor(name).predict(windows.observation())
+        metrics.update(
+            prediction,
+            windows.future,
+            windows.future_mask,
+            windows.future_category,
+            windows.considered,
+        )
+        scores[name] = metrics.result()["WSADE"]
+    assert scores["s2tnet"] < scores["cv"]

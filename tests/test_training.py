@@ -1,0 +1,281 @@
+"""The training loop: schedule, augmentation, loss, learning, checkpoints, resume, DDP, CLI."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from s2t_gym.cli import main
+from s2t_gym.data.apolloscape import load_windows, select_files
+from s2t_gym.data.scenes import HEADING, SceneBatch
+from s2t_gym.predictors import make_predictor
+from s2t_gym.predictors.s2tnet import S2TNetConfig
+from s2t_gym.training import (
+    TrainConfig,
+    WindowSet,
+    augment,
+    category_weights,
+    noam_rate,
+    train,
+    trajectory_loss,
+)
+
+torch.set_num_threads(1)
+SMALL = S2TNetConfig(spatio_temporal_layers=1, temporal_encoder_layers=1, decoder_layers=1)
+FAST = {"batch_size": 8, "warmup": 20, "lr_scale": 0.3, "checkpoint_every": 2, "val_every": 4}
+
+
+@pytest.fixture(scope="module")
+def windows(data_dir) -> SceneBatch:
+    return load_windows(select_files(data_dir, ["result_9048_3_frame.txt"]))
+
+
+@pytest.fixture(scope="module")
+def held_out(data_dir) -> SceneBatch:
+    return load_windows(select_files(data_dir, ["result_9048_1_frame.txt"]), stride=3)
+
+
+def test_noam_schedule_warms_up_then_decays():
+    config = TrainConfig(steps=100, warmup=10, decay_steps=20)
+    rates = [noam_rate(s, config, 32) for s in range(100)]
+    peak = 32**-0.5 * 10**-0.5
+    assert math.isclose(rates[9], peak) and max(rates) == rates[9]
+    assert all(a < b for a, b in zip(rates[:9], rates[1:10], strict=True))
+    assert math.isclose(rates[50], 32**-0.5 * 51**-0.5)
+    assert math.isclose(rates[90], 32**-0.5 * 91**-0.5 * 10 / 20) and rates[99] < rates[90]
+
+
+def distances(points: torch.Tensor) -> torch.Tensor:
+    """(P, 2) -> (P, P) distances between every pair of points."""
+    return (points[:, None] - points[None]).norm(dim=-1)
+
+
+def test_augmentation_is_a_true_rotation(windows):
+    batch = WindowSet(windows[np.arange(16)]).batch(np.arange(16))
+    turned = augment(batch, torch.Generator().manual_seed(0))
+    mask = batch["history_mask"]
+    for b in range(4):
+        xy, new = batch["history"][b, :, :, :2][mask[b]], turned["history"][b, :, :, :2][mask[b]]
+        # Distances between every pair of points (so speeds too) are preserved...
+        torch.testing.assert_close(distances(new), distances(xy), atol=1e-3, rtol=0)
+        # ...and it is one rotation, not a reflection: the same angle for points and headings.
+        angle = torch.atan2(new[:, 1], new[:, 0]) - torch.atan2(xy[:, 1], xy[:, 0])
+        far = xy.norm(dim=-1) > 1.0
+        turn = torch.remainder(angle[far] - angle[far][0] + math.pi, 2 * math.pi) - math.pi
+        assert turn.abs().max() < 1e-3
+        heading = (
+            turned["history"][b, :, :, HEADING][mask[b]]
+            - batch["history"][b, :, :, HEADING][mask[b]]
+        )
+        assert torch.allclose(torch.cos(heading), torch.cos(angle[far][0]), atol=1e-4)
+        future = batch["future"][b][batch["future_mask"][b]]
+        turned_future = turned["future"][b][batch["future_mask"][b]]
+        torch.testing.assert_close(
+            turned_future.norm(dim=-1), future.norm(dim=-1), atol=1e-3, rtol=0
+        )
+    assert not torch.equal(turned["history"], batch["history"])
+    # The input is left untouched.
+    assert torch.equal(
+        batch["history"], WindowSet(windows[np.arange(16)]).batch(np.arange(16))["history"]
+    )
+
+
+def test_category_weights_follow_the_metric(windows):
+    weights = category_weights(windows)
+    scored = windows.future_mask & windows.considered[:, :, None]
+    types = windows.future_category[scored]
+    assert weights[5] == 0 and weights[0] == 0
+    assert math.isclose(float(weights[torch.from_numpy(types)].mean()), 1.0, rel_tol=1e-5)
+    share_p = float(weights[3] * (types == 3).sum())
+    share_v = float(weights[1] * (types == 1).sum() + weights[2] * (types == 2).sum())
+    assert math.isclose(share_p / share_v, 0.58 / 0.20, rel_tol=1e-4)
+
+
+@pytest.mark.parametrize("target", ["positions", "displacements"])
+@pytest.mark.parametrize("loss", ["l2", "mse", "l1"])
+def test_loss_ignores_unscored_points(windows, loss, target):
+    batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
+    config = TrainConfig(loss=loss, target=target)
+    noise = torch.randn(batch["future"].shape, generator=torch.Generator().manual_seed(0))
+    prediction = batch["future"] + noise
+    reference = trajectory_loss(prediction, batch, config, None)
+    unscored = ~(batch["future_mask"] & batch["history_mask"][:, :, -1:])
+    if target == "displacements":
+        # A point's step also uses the point before it: only perturb where neither counts.
+        unscored = unscored & torch.cat([unscored[:, :, 1:], unscored[:, :, -1:]], dim=2)
+    moved = prediction + 40.0 * unscored[..., None]
+    assert torch.equal(trajectory_loss(moved, batch, config, None), reference)
+    assert trajectory_loss(batch["future"], batch, config, None) < 1e-3
+    assert reference > 0.5
+
+
+def _weights_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_training_lowers_the_loss_and_writes_loadable_checkpoints(tmp_path, windows, held_out):
+    from s2t_gym.predictors.s2tnet import S2TNet
+
+    few = windows[np.arange(0, 64, 2)]
+    config = TrainConfig(
+        steps=40,
+        batch_size=32,
+        warmup=10,
+        lr_scale=0.1,
+        rotate=False,
+        val_every=10,
+        checkpoint_every=10,
+    )
+    summary = train(
+        "s2tnet",
+        few,
+        held_out,
+        tmp_path / "m.pt",
+        config,
+        SMALL,
+        progress=False,
+        log_dir=tmp_path / "logs",
+    )
+    assert summary["step"] == 40 and len(summary["history"]) == 4
+    predictor = make_predictor("s2tnet", str(tmp_path / "m.pt"))
+    assert predictor.config == SMALL
+    state = torch.load(tmp_path / "m.pt.state.pt", weights_only=True)
+    assert state["step"] == 40 and state["optimizer"]["state"]
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "logs"))
+    # The loss on the training windows, before and after (the model starts at CV).
+    batch = WindowSet(few).batch(np.arange(few.batch_size))
+    torch.manual_seed(config.seed)
+    losses = []
+    for weights in (S2TNet(SMALL).state_dict(), state["model"]):
+        model = S2TNet(SMALL).eval()
+        model.load_state_dict(weights)
+        with torch.no_grad():
+            prediction = model(batch["history"], batch["history_mask"], batch["category"])
+        losses.append(float(trajectory_loss(prediction, batch, config, None)))
+    assert losses[1] < 0.95 * losses[0]
+    # The published model is the best validated one.
+    best = min(summary["history"], key=lambda h: h["WSADE"])
+    assert torch.load(tmp_path / "m.pt", weights_only=True)["step"] == best["step"]
+
+
+def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path, windows):
+    config = TrainConfig(steps=6, ema_decay=0.9, **FAST)
+    train("s2tnet", windows, None, tmp_path / "a.pt", config, SMALL, progress=False)
+    first = TrainConfig(steps=3, ema_decay=0.9, **FAST)
+    train("s2tnet", windows, None, tmp_path / "b.pt", first, SMALL, progress=False)
+    train("s2tnet", windows, None, tmp_path / "b.pt", config, SMALL, resume=True, progress=False)
+    a = torch.load(tmp_path / "a.pt.state.pt", weights_only=True)
+    b = torch.load(tmp_path / "b.pt.state.pt", weights_only=True)
+    assert a["step"] == b["step"] == 6
+    assert _weights_equal(a["model"], b["model"]) and _weights_equal(a["ema"], b["ema"])
+    assert _weights_equal(a["optimizer"]["state"][0], b["optimizer"]["state"][0])
+
+
+def test_resume_refuses_changed_settings(tmp_path, windows):
+    train(
+        "s2tnet",
+        windows,
+        None,
+        tmp_path / "m.pt",
+        TrainConfig(steps=2, **FAST),
+        SMALL,
+        progress=False,
+    )
+    changed = TrainConfig(steps=4, **{**FAST, "batch_size": 4})
+    with pytest.raises(ValueError, match="batch_size"):
+        train(
+            "s2tnet", windows, None, tmp_path / "m.pt", changed, SMALL, resume=True, progress=False
+        )
+
+
+def test_only_learned_predictors_train(windows, tmp_path):
+    with pytest.raises(ValueError, match="not a learned predictor"):
+        train("cv", windows, None, tmp_path / "m.pt")
+
+
+def _ddp_rank(rank: int, port: int, folder: str, windows: SceneBatch) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=2)
+    try:
+        config = TrainConfig(steps=4, **FAST)
+        summary = train("s2tnet", windows, None, f"{folder}/m.pt", config, SMALL, progress=False)
+        torch.save(summary["model"].state_dict(), f"{folder}/rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_processes_end_with_identical_weights(tmp_path, windows):
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    mp.spawn(_ddp_rank, args=(port, str(tmp_path), windows[np.arange(80)]), nprocs=2, join=True)
+    zero = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    one = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    assert _weights_equal(zero, one)
+    # They trained: the weights moved away from the common start.
+    from s2t_gym.predictors.s2tnet import S2TNet
+
+    torch.manual_seed(0)
+    assert not _weights_equal(zero, S2TNet(SMALL).state_dict())
+    assert torch.load(tmp_path / "m.pt.state.pt", weights_only=True)["step"] == 4
+
+
+def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys):
+    out = tmp_path / "cli.pt"
+    code = main(
+        [
+            "train",
+            "--predictor",
+            "s2tnet",
+            "--data-dir",
+            str(data_dir),
+            "--train-files",
+            "result_9048_3_frame.txt",
+            "--val-files",
+            "result_9048_1_frame.txt",
+            "--out",
+            str(out),
+            "--steps",
+            "4",
+            "--batch-size",
+            "8",
+            "--warmup",
+            "10",
+            "--val-every",
+            "2",
+            "--threads",
+            "1",
+            "--set",
+            "spatio_temporal_layers=1",
+            "temporal_encoder_layers=1",
+            "decoder_layers=1",
+            "--no-rotate",
+        ]
+    )
+    assert code == 0
+    assert "best WSADE" in capsys.readouterr().out
+    assert make_predictor("s2tnet", str(out)).config == SMALL
+    assert (
+        main(
+            [
+                "train",
+                "--predictor",
+                "s2tnet",
+                "--data-dir",
+                str(data_dir),
+                "--out",
+                str(out),
+                "--set",
+                "d_modle=3",
+            ]
+        )
+        == 2
+    )
