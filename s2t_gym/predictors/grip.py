@@ -7,16 +7,19 @@ Scene -> per-frame displacement features -> input normalisation -> 3 graph-convo
 a temporal convolution, residual) -> per agent, GRU encoder and autoregressive GRU decoders
 (the mean of three) -> 6 future displacements, summed onto the last observed position.
 
-``GripConfig(published=True)`` is the published recipe. ``published=False`` keeps the
-architecture and changes what the published model does poorly:
+``GripConfig()`` is the published recipe. Three switches change what it does poorly:
 
-* inputs: heading as (cos, sin), so that a rotated scene gives rotated inputs; length, width
-  and a category embedding;
-* edge importance: a weight per hop scaling the fixed graph, instead of a dense slot-indexed
-  matrix added to it (which ties a learned weight to an agent's slot number and links every
-  pair of agents, however far apart);
-* decoding starts from the mean history velocity rather than the last, noisy, displacement,
-  with zero-initialised output layers, so the untrained model is constant velocity.
+* ``published=False``: all inputs, heading as (cos, sin) so that a rotated scene gives
+  rotated inputs, length, width and a category embedding;
+* ``local_graph=True``: a weight per hop scaling the fixed graph, instead of a dense
+  slot-indexed matrix added to it (which ties a learned weight to an agent's slot number and
+  links every pair of agents, however far apart);
+* ``start_at_cv=True``: decoding starts from the mean history velocity rather than the last,
+  noisy, displacement, with zero-initialised output layers: the untrained model is constant
+  velocity.
+
+In short trainings on CPU the published graph and start learned faster than the last two
+switches (benchmarks/RESULTS.md), so ``published=False`` alone is the improved recipe.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
@@ -50,7 +53,11 @@ class GripConfig:
     """Every knob of the model; the defaults are the published ApolloScape model."""
 
     published: bool = True
-    """True: the published inputs and trainable graph; False: the improvements above."""
+    """True: the published inputs (dx, dy, heading, mask); False: all features."""
+    local_graph: bool = False
+    """Scale the fixed graph per hop instead of adding GRIP++'s dense trainable graph."""
+    start_at_cv: bool = False
+    """Decode from the mean history velocity with zero output layers (untrained = CV)."""
     channels: int = 64
     num_blocks: int = 3
     temporal_kernel: int = 5
@@ -58,7 +65,7 @@ class GripConfig:
     neighbour_distance: float = 10.0
     """Metres; agents closer than this at the last observed frame are neighbours."""
     max_agents: int = 120
-    """Slots of the published trainable graph (its size is fixed); more agents are an error."""
+    """Slots of the dense trainable graph (its size is fixed); more agents are an error."""
     hidden: int = 60
     gru_layers: int = 2
     num_decoders: int = 3
@@ -282,7 +289,7 @@ class Grip(nn.Module):
         widths = [config.in_channels] + [config.channels] * config.num_blocks
         pairs = zip(widths[:-1], widths[1:], strict=True)
         self.blocks = nn.ModuleList(GraphConvBlock(c_in, c_out, config) for c_in, c_out in pairs)
-        if config.published:
+        if not config.local_graph:
             # GRIP++'s trainable graph: added to the fixed one, indexed by slot, starts at ones.
             shape = (config.num_hops, config.max_agents, config.max_agents)
         else:
@@ -297,7 +304,7 @@ class Grip(nn.Module):
             else nn.Embedding(max(CATEGORIES) + 1, config.category_embedding)
         )
         self.decoders = nn.ModuleList(Seq2SeqDecoder(config) for _ in range(config.num_decoders))
-        if not config.published:
+        if config.start_at_cv:
             # Start exactly at constant velocity: the decoders learn corrections to it.
             for decoder in self.decoders:
                 nn.init.zeros_(decoder.output.weight)
@@ -345,7 +352,7 @@ class Grip(nn.Module):
                 f"history_mask (B, N, {HISTORY_STEPS}), got {tuple(history.shape)} and "
                 f"{tuple(history_mask.shape)}"
             )
-        if self.config.published and n > self.config.max_agents:
+        if not self.config.local_graph and n > self.config.max_agents:
             raise ValueError(
                 f"Grip: {n} agent slots exceed the trainable graph's {self.config.max_agents}; "
                 "compact the batch or raise GripConfig.max_agents"
@@ -365,17 +372,17 @@ class Grip(nn.Module):
         )  # (B, K, N, N)
         x = self.input_norm(self.features(history, history_mask, category), mask)
         for block, importance in zip(self.blocks, self.edge_importance, strict=True):
-            if self.config.published:
+            if not self.config.local_graph:
                 graph = (fixed + importance[:, :n, :n]) * pair  # (B, K, N, N)
             else:
                 graph = fixed * importance  # (B, K, N, N)
             x = block(x, graph, mask)  # (B, N, T, C)
 
         last_xy, velocity = last_position_and_velocity(history, history_mask)  # (B, N, 2) x2
-        if self.config.published:
-            start = displacement_features(history, history_mask)[:, :, -1]  # (B, N, 2)
-        else:
+        if self.config.start_at_cv:
             start = velocity
+        else:
+            start = displacement_features(history, history_mask)[:, :, -1]  # (B, N, 2)
         # Decode only agents present at the last frame, the ones scored (as published).
         encoded = x[present]  # (R, T, C)
         steps = torch.stack(
