@@ -353,9 +353,11 @@ def train(
             nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         if ema is not None:
+            # A short average early on, so the start's weights fade out quickly.
+            decay = min(config.ema_decay, (1 + step) / (10 + step))
             with torch.no_grad():
                 for average, current in zip(ema.parameters(), model.parameters(), strict=True):
-                    average.lerp_(current, 1.0 - config.ema_decay)
+                    average.lerp_(current, 1.0 - decay)
                 # Buffers (batch-norm statistics) are not averaged: take the current ones.
                 for average, current in zip(ema.buffers(), model.buffers(), strict=True):
                     average.copy_(current)
