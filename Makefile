@@ -8,6 +8,9 @@ BIN := $(VENV)/bin
 # The ApolloScape folder: $S2T_APOLLOSCAPE_DIR, else the shared copy beside the repository.
 S2T_APOLLOSCAPE_DIR ?= $(abspath ../shared/data/apolloscape)
 export S2T_APOLLOSCAPE_DIR
+# torch's OpenMP threads spin-wait by default, which slows everything on a busy machine.
+OMP_WAIT_POLICY ?= PASSIVE
+export OMP_WAIT_POLICY
 PREDICTOR ?= cv
 DEMO_ARGS ?= --predictor $(PREDICTOR) --split validation
 BENCH_PREDICTORS ?= cv
