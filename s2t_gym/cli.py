@@ -2,8 +2,9 @@
 
 Every subcommand is an entry of ``COMMANDS``: a module and the names of two functions in it,
 ``add_arguments(parser)`` and ``run(args) -> exit code``. The module is imported only when its
-subcommand runs, so ``s2t-gym --help`` stays fast. User errors (bad arguments, bad data) are
-raised as ``ValueError`` or ``OSError`` by the library and reported here on one line.
+subcommand runs, so one subcommand's missing or broken module cannot break the others.
+User errors (bad arguments, bad data) are raised as ``ValueError`` or ``OSError`` by the
+library and reported here on one line.
 
 Exit codes: 0 success, 1 a ``--fail-above`` gate failed, 2 bad arguments or data.
 """
@@ -16,10 +17,9 @@ import json
 import math
 import os
 import sys
-import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 from s2t_gym.atomic import write_text_atomic
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
@@ -306,7 +306,7 @@ def run_export(args: argparse.Namespace) -> int:
 class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line (with a pointer to ``--help``)."""
 
-    def error(self, message: str) -> typing.NoReturn:
+    def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
