@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from s2t_gym.cli import main, write_json_atomic
+from s2t_gym.cli import COMMANDS, Command, main, write_json_atomic
 from s2t_gym.data import load_windows, select_files
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity
@@ -233,3 +233,18 @@ def test_apolloscape_options_are_rejected_by_another_source(
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown option 'data_dir'" in err[0]
+
+
+def test_a_subcommand_whose_module_is_missing_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    broken = Command("s2t_gym.no_such_module", "add_arguments", "run", "a missing module")
+    monkeypatch.setitem(COMMANDS, "broken", broken)
+    assert main(["broken"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "s2t-gym broken: error: not available here (No module named 's2t_gym.no_such_module')"
+    ]
+    # The other commands are unaffected.
+    assert main(["export", "--predictor", "cvv", "--out", "unused.txt"]) == 2
+    assert "unknown predictor 'cvv'" in capsys.readouterr().err
