@@ -401,3 +401,6 @@ class GripPredictor(LearnedPredictor):
     name = "grip"
     model_class = Grip
     config_class = GripConfig
+    # The model is only roughly rotation invariant; averaging 4 turns of the scene cut the
+    # held-out WSADE by about 0.01 (benchmarks/RESULTS.md) for 4x the (small) inference cost.
+    default_test_rotations = 4
