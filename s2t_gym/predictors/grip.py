@@ -7,7 +7,8 @@ Scene -> per-frame displacement features -> input normalisation -> 3 graph-convo
 a temporal convolution, residual) -> per agent, GRU encoder and autoregressive GRU decoders
 (the mean of three) -> 6 future displacements, summed onto the last observed position.
 
-``GripConfig()`` is the published recipe. Three switches change what it does poorly:
+``GripConfig()`` is the published recipe. Three switches change what it does poorly, or
+not at all:
 
 * ``published=False``: all inputs, heading as (cos, sin) so that a rotated scene gives
   rotated inputs, length, width and a category embedding;
@@ -18,8 +19,10 @@ a temporal convolution, residual) -> per agent, GRU encoder and autoregressive G
   noisy, displacement, with zero-initialised output layers: the untrained model is constant
   velocity.
 
-In short trainings on CPU the published graph and start learned faster than the last two
-switches (benchmarks/RESULTS.md), so ``published=False`` alone is the improved recipe.
+In 20-minute trainings on a 2-core CPU none of them beat the published recipe on the
+held-out files (benchmarks/RESULTS.md): the extra inputs were no better, and the local graph
+with the constant-velocity start stayed near constant velocity's score. The shipped weights
+use the published recipe.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
@@ -214,17 +217,16 @@ class GraphConvolution(nn.Module):
 class TemporalConvolution(nn.Module):
     """Normalise, ReLU, convolve each agent's features over time (kernel K x 1), normalise.
 
-    The convolution is a linear layer over K time-shifted copies (zero-padded), which runs
-    several times faster on CPU than a (K, 1) 2-D convolution of these small sizes.
+    The convolution is a linear layer over K time-shifted, zero-padded copies: the (K, 1)
+    convolution of the published model in the (B, N, T, C) layout used throughout.
     """
 
-    def __init__(self, channels: int, kernel: int, dropout: float = 0.0) -> None:
+    def __init__(self, channels: int, kernel: int) -> None:
         super().__init__()
         self.kernel = kernel
         self.norm_in = MaskedBatchNorm(channels)
         self.conv = nn.Linear(channels * kernel, channels)
         self.norm_out = MaskedBatchNorm(channels)
-        self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, N, T, C), (B, N, 1, 1) -> (B, N, T, C)."""
@@ -233,7 +235,7 @@ class TemporalConvolution(nn.Module):
         half = self.kernel // 2
         padded = nn.functional.pad(x, (0, 0, half, half))  # (B, N, T + K - 1, C)
         windows = torch.cat([padded[:, :, k : k + t] for k in range(self.kernel)], -1)
-        return self.dropout(self.norm_out(self.conv(windows), mask))  # (B, N, T, C)
+        return self.norm_out(self.conv(windows), mask)  # (B, N, T, C)
 
 
 class GraphConvBlock(nn.Module):
