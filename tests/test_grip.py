@@ -80,13 +80,14 @@ def test_rejects_bad_shapes(scenes: SceneBatch) -> None:
 def test_padded_slots_never_reach_real_agents(
     scenes: SceneBatch, variant: str, training: bool
 ) -> None:
-    """Garbage in padded slots (and at missing frames) changes no real agent's output."""
+    """Extra padded slots holding garbage (and garbage at missing frames) change no real
+    agent's output, in training mode too (normalisation statistics skip padding)."""
     grip = model(VARIANTS[variant]).train(training)
+    torch.manual_seed(1)
+    reference = grip(*tensors(scenes))
+
     padded = scenes.pad_agents(scenes.num_agents + 3)
     history, mask, category = tensors(padded)
-    torch.manual_seed(1)
-    reference = grip(history, mask, category)
-
     noisy = history.clone()
     rng = np.random.default_rng(0)
     noise = torch.from_numpy(rng.normal(0, 50, noisy.shape).astype(np.float32))
@@ -97,7 +98,7 @@ def test_padded_slots_never_reach_real_agents(
     perturbed = grip(noisy, mask, noisy_category)
 
     real = torch.from_numpy(padded.agent_mask)
-    torch.testing.assert_close(perturbed[real], reference[real])
+    torch.testing.assert_close(perturbed[real], reference[real[:, : scenes.num_agents]])
     assert (perturbed[~real] == 0).all()
 
 
