@@ -59,6 +59,10 @@ def save_checkpoint(path: str | os.PathLike[str], checkpoint: dict[str, Any]) ->
     os.close(handle)
     try:
         torch.save(checkpoint, temporary)
+        # mkstemp makes the file private (0600); give it the mode a plain open() would.
+        umask = os.umask(0o022)
+        os.umask(umask)
+        os.chmod(temporary, 0o666 & ~umask)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
