@@ -211,14 +211,15 @@ def validate(
     """The official metric of ``predictor`` over ``windows`` (batched by agent count)."""
     metrics = DisplacementMetrics()
     order = np.argsort(windows.width, kind="stable")
+    device = next(predictor.model.parameters()).device
     for start in range(0, order.size, batch_size):
         index = order[start : start + batch_size]
         batch = windows.batch(index)
         prediction = predictor.predict_tensors(
-            batch["history"], batch["history_mask"], batch["category"]
+            *(batch[k].to(device) for k in ("history", "history_mask", "category"))
         )
         metrics.update(
-            prediction.numpy(),
+            prediction.cpu().numpy(),
             batch["future"].numpy(),
             batch["future_mask"].numpy(),
             batch["future_category"].numpy(),
@@ -247,6 +248,7 @@ def train(
     minutes: float | None = None,
     log_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    device: str | torch.device = "cpu",
 ) -> dict[str, Any]:
     """Train ``predictor_name``; write the best (or last) model to ``out``.
 
@@ -268,8 +270,9 @@ def train(
     distributed = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
 
+    device = torch.device(device)
     torch.manual_seed(config.seed)
-    model = cls.model_class(model_config)
+    model = cls.model_class(model_config).to(device)
     ema = copy.deepcopy(model) if config.ema_decay else None
     optimizer = torch.optim.Adam(model.parameters(), lr=0.0, betas=(0.9, 0.98), eps=1e-9)
     summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
@@ -289,10 +292,14 @@ def train(
         step, summary = state["step"], state["summary"]
         logger.info("resuming %s from step %d", state_path, step)
 
-    trained = nn.parallel.DistributedDataParallel(model) if distributed else model
+    if distributed:
+        ids = [device.index] if device.type == "cuda" else None
+        trained = nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    else:
+        trained = model
     data = WindowSet(train_windows)
     validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
-    weights = category_weights(data.windows) if config.category_weights else None
+    weights = category_weights(data.windows).to(device) if config.category_weights else None
     d_model = int(getattr(model_config, "d_model", 32))
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
@@ -342,6 +349,7 @@ def train(
         batch = data.batch(index)
         if config.rotate:
             batch = augment(batch, generator)
+        batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)
         model.train()
@@ -494,6 +502,11 @@ def add_train_arguments(parser: Any) -> None:
         help="torch threads per process (default: cores / processes)",
     )
     parser.add_argument(
+        "--device",
+        default="cpu",
+        help="cpu (the documented recipe) or cuda (one GPU per process)",
+    )
+    parser.add_argument(
         "--set",
         nargs="+",
         default=[],
@@ -544,8 +557,12 @@ def run_train(args: Any) -> int:
     """``s2t-gym train``: load the files, train, print the best validation scores."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
+    device = torch.device(args.device)
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     cls = predictor_class(args.predictor)
@@ -572,6 +589,7 @@ def run_train(args: Any) -> int:
         resume=args.resume,
         minutes=args.minutes,
         log_dir=args.log_dir or f"{args.out}.logs",
+        device=device,
     )
     if int(os.environ.get("RANK", "0")) == 0:
         best = summary["best"]

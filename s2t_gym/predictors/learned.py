@@ -132,14 +132,16 @@ class LearnedPredictor(Predictor):
         used = history_mask.any(axis=2)
         width = int(np.flatnonzero(used.any(axis=0)).max()) + 1 if used.any() else 1
         out = np.zeros((b, n, 6, 2), np.float32)
+        device = next(self.model.parameters()).device
         for start in range(0, b, self.max_batch):
             stop = min(start + self.max_batch, b)
             prediction = self.predict_tensors(
-                torch.from_numpy(np.ascontiguousarray(history[start:stop, :width])),
-                torch.from_numpy(np.ascontiguousarray(history_mask[start:stop, :width])),
-                torch.from_numpy(np.ascontiguousarray(category[start:stop, :width])),
+                *(
+                    torch.from_numpy(np.ascontiguousarray(a[start:stop, :width])).to(device)
+                    for a in (history, history_mask, category)
+                )
             )
-            out[start:stop, :width] = prediction.numpy()
+            out[start:stop, :width] = prediction.cpu().numpy()
         return out
 
     def checkpoint(self, **extra: Any) -> dict[str, Any]:

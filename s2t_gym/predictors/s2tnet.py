@@ -14,9 +14,14 @@ Departures from the public implementation, each for a reason:
   frame); the others get constant velocity, as they are never scored;
 * the generator predicts a correction to the constant-velocity step, so an untrained model
   starts at constant velocity's score;
-* the encoder runs once; decoding is causal in training and inference alike. Training feeds
-  the decoder its own detached rollout rather than the ground truth (teacher forcing
-  learns to copy the previous true step and drifts at test time).
+* the correction lives in each agent's own frame (x along its motion) and has a part
+  proportional to its speed, so one learned rule ("slow down a little", "keep turning")
+  holds in every direction and at every speed; the encoder also gets the agent's own
+  history in that frame (``agent_frame``, ``speed_relative``);
+* the encoder runs once; decoding is causal in training and inference alike. Inference
+  decodes one position at a time from per-layer caches; training feeds the decoder its own
+  detached rollout (teacher forcing learns to copy the previous true step and drifts at
+  test time), then runs one parallel causal pass with gradients, which computes the same.
 
 Shape legend: B scenes, N agent slots, T frames, C channels (d_model), H heads, M agents
 to predict, F input features.
@@ -167,7 +172,7 @@ def constant_velocity(
 
     The velocity is (last - first observed position) / frames between them.
     """
-    frames = torch.arange(HISTORY_STEPS)
+    frames = torch.arange(HISTORY_STEPS, device=history.device)
     seen = history_mask.any(dim=2)  # (B, N)
     first = (
         torch.where(history_mask, frames, HISTORY_STEPS).amin(dim=2).clamp(max=HISTORY_STEPS - 1)
@@ -178,7 +183,9 @@ def constant_velocity(
     last_xy = torch.gather(xy, 2, last[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
     span = (last - first).clamp(min=1)[..., None]
     velocity = torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
-    ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(1, FUTURE_STEPS + 1)  # (B, N, 6)
+    ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(
+        1, FUTURE_STEPS + 1, device=history.device
+    )  # (B, N, 6)
     future = last_xy[:, :, None] + velocity[:, :, None] * ahead[..., None]  # (B, N, 6, 2)
     return torch.where(seen[..., None, None], future, 0.0), velocity, last_xy
 
@@ -459,11 +466,12 @@ class S2TNet(nn.Module):
         """(B, T, N, N) bool: query i may attend key j (j observed, near enough; or j == i)."""
         observed = history_mask.transpose(1, 2)  # (B, T, N)
         n = observed.shape[-1]
-        mask = observed[:, :, None, :] | torch.eye(n, dtype=torch.bool)  # (B, T, N, N)
+        itself = torch.eye(n, dtype=torch.bool, device=observed.device)
+        mask = observed[:, :, None, :] | itself  # (B, T, N, N)
         if self.config.neighbour_radius > 0:
             xy = history[..., :2].transpose(1, 2)  # (B, T, N, 2)
             near = torch.cdist(xy, xy) <= self.config.neighbour_radius  # (B, T, N, N)
-            mask = mask & (near | torch.eye(n, dtype=torch.bool))
+            mask = mask & (near | itself)
         return mask
 
     def encode(
@@ -568,7 +576,8 @@ class S2TNet(nn.Module):
         if self.config.agent_frame:
             axis = agent_frame(cv, history[index][:, -1, HEADING])
         else:
-            axis = torch.zeros_like(cv) + torch.tensor([1.0, 0.0])
+            axis = torch.zeros_like(cv)
+            axis[:, 0] = 1.0
         memory, key_mask = self.encode(history, history_mask, index, axis)
         base = cv if self.config.residual_to_cv else torch.zeros_like(cv)
         # The first decoder input is the last observed step (CV where that is unknown).
