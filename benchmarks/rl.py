@@ -140,9 +140,30 @@ def main() -> None:
             except (ValueError, OSError, RuntimeError) as error:
                 skipped[name] = str(error).splitlines()[0]
     features = [f for f in args.features if f not in skipped]
-    wall = time.perf_counter()
+    start = time.perf_counter()
     results = {"idle": drive(make_env("none"), lambda observation: IDLE, episodes)}
-    per_seed = {}
+    per_seed: dict[str, list[dict]] = {}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+
+    def save(complete: bool) -> None:
+        """Write everything so far (after every run, so a stopped benchmark keeps its runs)."""
+        write_json_atomic(
+            args.json,
+            {
+                "machine": machine(),
+                "scenario": SCENARIO,
+                "timesteps": timesteps,
+                "seeds": seeds,
+                "eval_episodes": episodes,
+                "ppo": PPO_SETTINGS,
+                "complete": complete,
+                "wall_seconds": time.perf_counter() - start,
+                "results": results,
+                "runs": per_seed,
+                "skipped": skipped,
+            },
+        )
+
     for name in features:
         per_seed[name] = []
         for seed in seeds:
@@ -154,8 +175,9 @@ def main() -> None:
                 f"({run['train_seconds']:.0f} s training)",
                 flush=True,
             )
+            save(complete=False)
         results[name] = summarise(per_seed[name])
-    wall = time.perf_counter() - wall
+    wall = time.perf_counter() - start
 
     print(
         f"\nPPO on {SCENARIO}, {timesteps} steps x seeds {seeds}, {episodes} evaluation "
@@ -176,22 +198,7 @@ def main() -> None:
         )
     for name, reason in skipped.items():
         print(f"{name}: skipped ({reason})")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(
-        args.json,
-        {
-            "machine": machine(),
-            "scenario": SCENARIO,
-            "timesteps": timesteps,
-            "seeds": seeds,
-            "eval_episodes": episodes,
-            "ppo": PPO_SETTINGS,
-            "wall_seconds": wall,
-            "results": results,
-            "runs": per_seed,
-            "skipped": skipped,
-        },
-    )
+    save(complete=True)
 
 
 if __name__ == "__main__":

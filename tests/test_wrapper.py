@@ -244,3 +244,24 @@ def test_docstring_example_runs() -> None:
     import s2t_gym.wrappers
 
     assert doctest.testmod(s2t_gym.wrappers, raise_on_error=True).attempted > 0
+
+
+def test_readme_driving_example_runs(capsys) -> None:
+    import re
+    from pathlib import Path
+
+    import torch
+
+    torch.set_num_threads(1)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = re.findall(r"^```python\n(.*?)^```", readme, flags=re.S | re.M)
+    (example,) = [block for block in blocks if "PredictiveFeatureWrapper" in block]
+    # The same code on a smoke-test budget: one PPO rollout of 64 steps.
+    quick = example.replace("total_timesteps=20_000", "total_timesteps=64")
+    quick = quick.replace("n_steps=256", "n_steps=64")
+    assert quick.count("64") >= 2, "the README example changed: update this test"
+    namespace: dict = {}
+    exec(compile(quick, "README.md", "exec"), namespace)
+    assert namespace["model"].num_timesteps >= 64
+    assert namespace["env"].action_space.contains(int(namespace["action"]))
+    assert set(namespace["observation"]) == {"observation", "predicted_future", "predicted_mask"}
