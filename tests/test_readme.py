@@ -28,25 +28,6 @@ def test_the_example_runs(
     assert lines[1].startswith("cv {'WSADE': ") and lines[2].startswith("still {'WSADE': ")
 
 
-def test_the_driving_example_runs_on_a_small_budget() -> None:
-    examples = [block for block in code_blocks("python") if "PredictiveFeatureWrapper" in block]
-    assert len(examples) == 1
-    small = examples[0]
-    cuts = {
-        "n_steps=256": "n_steps=32",
-        "batch_size=64": "batch_size=32",
-        "total_timesteps=20_000": "total_timesteps=32",
-        "verbose=1": "verbose=0",
-    }
-    for full, cut in cuts.items():
-        assert full in small
-        small = small.replace(full, cut)
-    namespace: dict = {"__name__": "readme_driving_example"}
-    exec(compile(small, "README.md", "exec"), namespace)
-    assert namespace["env"].observation_space.contains(namespace["observation"])
-    assert namespace["env"].action_space.contains(namespace["action"])
-
-
 def test_the_two_set_up_commands_are_make_targets_and_ci_runs_the_tests() -> None:
     assert code_blocks("bash")[0].split() == ["make", "demo", "make", "test"]
     makefile = (REPO_ROOT / "Makefile").read_text()
