@@ -3,10 +3,14 @@
     python benchmarks/accuracy.py [--predictors cv grip s2tnet] [--checkpoint NAME=PATH ...]
                                   [--data-dir DIR] [--stride 1] [--json OUT]
 
-The held-out sequences are ``s2t_gym.data.splits.VALIDATION_FILES`` (whole files no
-predictor trains on). A predictor joins the table once it is registered and its weights load
-(shipped weights by default, or ``--checkpoint``); one that cannot be built is listed with the
-reason instead of a row, and the command then exits with code 1.
+The held-out sequences are ``s2t_gym.data.splits.VALIDATION_FILES`` (whole files that
+held-out training runs leave out). A predictor joins the table once it is registered and its
+weights load (shipped weights by default, or ``--checkpoint``); one that cannot be built is
+listed with the reason instead of a row, and the command then exits with code 1.
+
+Shipped weights are usually trained on all 53 files, held-out ones included: a learned
+predictor scored with them gets a warning and its row is marked, since only weights of a
+held-out run (``--checkpoint NAME=PATH``) give a fair row here.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from s2t_gym.cli import format_counts, format_table, write_json_atomic
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import make_predictor
+from s2t_gym.predictors.learned import LearnedPredictor
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "accuracy.json"
 
@@ -46,13 +51,20 @@ def main() -> int:
     args = parser.parse_args()
     checkpoints = _checkpoints(args.checkpoint)
 
-    rows, seconds, unavailable = {}, {}, {}
+    rows, seconds, unavailable, shipped = {}, {}, {}, set()
     for name in args.predictors:
         try:
             predictor = make_predictor(name, checkpoints.get(name))
         except (ValueError, OSError) as error:
             unavailable[name] = str(error).splitlines()[0]
             continue
+        if isinstance(predictor, LearnedPredictor) and name not in checkpoints:
+            print(
+                f"warning: {name} runs with its shipped weights, which may have been trained on "
+                f"the held-out files; pass --checkpoint {name}=<held-out weights> for a fair row",
+                file=sys.stderr,
+            )
+            shipped.add(name)
         start = time.perf_counter()
         metrics = evaluate(
             predictor,
@@ -67,7 +79,7 @@ def main() -> int:
 
     print(f"Held-out sequences: {len(VALIDATION_FILES)} files, stride {args.stride}; {machine()}")
     if rows:
-        print(format_table(rows))
+        print(format_table({f"{n} (shipped)" if n in shipped else n: r for n, r in rows.items()}))
         for name, result in rows.items():
             print(f"{name}: {format_counts(result)}; {seconds[name]:.1f} s")
     for name, reason in unavailable.items():
@@ -81,7 +93,12 @@ def main() -> int:
             "stride": args.stride,
             "machine": machine(),
             "results": {
-                name: {**result, "seconds": seconds[name], "checkpoint": checkpoints.get(name)}
+                name: {
+                    **result,
+                    "seconds": seconds[name],
+                    "checkpoint": checkpoints.get(name),
+                    "shipped_weights": name in shipped,
+                }
                 for name, result in rows.items()
             },
             "unavailable": unavailable,
