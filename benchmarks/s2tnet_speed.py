@@ -110,10 +110,14 @@ def main() -> None:
     parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
     parser.add_argument("--checkpoint", default=None, help="weights (default: shipped/untrained)")
     parser.add_argument("--threads", type=int, default=os.cpu_count())
+    parser.add_argument("--max-windows", type=int, default=None, help="a quick check only")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    windows = WindowSet(load_windows(select_files(args.data_dir, VALIDATION_FILES)))
+    scenes = load_windows(select_files(args.data_dir, VALIDATION_FILES))
+    if args.max_windows:
+        scenes = scenes[np.arange(min(args.max_windows, scenes.batch_size))]
+    windows = WindowSet(scenes)
     try:
         base = S2TNetPredictor.load(args.checkpoint)
     except FileNotFoundError:
