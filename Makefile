@@ -12,7 +12,14 @@ export S2T_APOLLOSCAPE_DIR
 OMP_WAIT_POLICY ?= PASSIVE
 export OMP_WAIT_POLICY
 PREDICTOR ?= cv
+# The demo runs on simulated highway-env traffic (no data needed); SOURCE=apolloscape scores the
+# 8 held-out ApolloScape sequences instead.
+SOURCE ?= highway
+ifeq ($(SOURCE),apolloscape)
 DEMO_ARGS ?= --predictor $(PREDICTOR) --split validation
+else
+DEMO_ARGS ?= --predictor $(PREDICTOR) --source highway --scenario highway-fast-v0 --episodes 3 --seed 0
+endif
 BENCH_PREDICTORS ?= cv
 SOURCES := s2t_gym tests benchmarks
 

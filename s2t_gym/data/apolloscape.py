@@ -293,7 +293,7 @@ def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> S
         seen = history_mask[fallback]
         offset[fallback] = (position[fallback, :, :HISTORY_STEPS] * seen[..., None]).sum(
             axis=(1, 2)
-        ) / seen.sum(axis=(1, 2))[:, None]
+        ) / np.maximum(seen.sum(axis=(1, 2)), 1)[:, None]  # a window with no agent stays at 0
     local = position  # centred in place: the global positions are not needed any more
     local -= offset[:, None, None, :]
 
