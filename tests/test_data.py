@@ -166,7 +166,6 @@ def test_empty_batch_from_a_short_file(tmp_path: Path) -> None:
         make_windows(read_sequence(path), stride=0)
 
 
-
 def test_windows_across_a_long_gap_have_finite_offsets(tmp_path: Path) -> None:
     # Frames 0-5 and 20-31 only: the windows starting at 6..14 see no agent in their history.
     path = tmp_path / "gap.txt"
@@ -178,6 +177,7 @@ def test_windows_across_a_long_gap_have_finite_offsets(tmp_path: Path) -> None:
     assert np.isfinite(batch.offset).all()
     np.testing.assert_array_equal(batch.offset[empty], 0.0)
     assert not batch.considered[empty].any()
+
 
 BAD_LINES = {
     "wrong column count": ("10 8 1 1.5 2.5 0.0 4.0 2.0 1.5", "expected 10 fields"),
