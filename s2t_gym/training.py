@@ -205,6 +205,10 @@ def augment(batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[
     return out
 
 
+SELECTION_KEY = "weighted_ADE"
+"""Validation key that picks the best checkpoint: WSADE renormalised over present categories."""
+
+
 def validate(
     predictor: LearnedPredictor, windows: WindowSet, batch_size: int = 128
 ) -> dict[str, float]:
@@ -225,7 +229,9 @@ def validate(
             batch["future_category"].numpy(),
             batch["history_mask"][:, :, -1].numpy(),
         )
-    return metrics.result()
+    # WSADE is NaN where a category never occurs (highway traffic has vehicles only); the
+    # renormalised weighted error equals WSADE otherwise, so it selects checkpoints everywhere.
+    return {**metrics.result(), SELECTION_KEY: metrics.weighted_error()}
 
 
 def _differences(saved: dict[str, Any], current: dict[str, Any], ignore: tuple[str, ...]) -> list:
@@ -325,7 +331,12 @@ def train(
         """Write ``out`` when the validated weights are the best so far (or no validation)."""
         final = ema if ema is not None else model
         best = summary["best"]
-        if scores is None or best is None or scores["WSADE"] < best["WSADE"]:
+        # States saved before the selection key existed resume with their WSADE.
+        if (
+            scores is None
+            or best is None
+            or scores[SELECTION_KEY] < best.get(SELECTION_KEY, best["WSADE"])
+        ):
             if scores is not None:
                 summary["best"], summary["best_step"] = scores, step
             cls(model_config, copy.deepcopy(final)).save(
@@ -380,7 +391,7 @@ def train(
                 final = ema if ema is not None else model
                 scores = validate(cls(model_config, final, config.val_rotations), validation)
                 summary["history"].append(
-                    {"step": step, "WSADE": scores["WSADE"], "WSFDE": scores["WSFDE"]}
+                    {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
                 )
                 publish(scores)
                 logger.info(
@@ -400,7 +411,8 @@ def train(
             bar.update(1)
             best = summary["best"]
             bar.set_postfix(
-                loss=f"{loss_value:.3f}", val_WSADE=f"{best['WSADE']:.3f}" if best else "-"
+                loss=f"{loss_value:.3f}",
+                val_WSADE=f"{best.get(SELECTION_KEY, best['WSADE']):.3f}" if best else "-",
             )
     if rank == 0:
         if validation is None:
@@ -594,8 +606,9 @@ def run_train(args: Any) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         best = summary["best"]
         scores = (
-            f"best WSADE {best['WSADE']:.4f} WSFDE {best['WSFDE']:.4f} at step "
-            f"{summary['best_step']}"
+            f"best WSADE {best['WSADE']:.4f} WSFDE {best['WSFDE']:.4f} "
+            f"(over the categories present {best.get(SELECTION_KEY, float('nan')):.4f})"
+            f" at step {summary['best_step']}"
             if best
             else "no validation"
         )

@@ -18,6 +18,7 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.predictors import make_predictor
 from s2t_gym.predictors.s2tnet import S2TNetConfig
 from s2t_gym.training import (
+    SELECTION_KEY,
     TrainConfig,
     WindowSet,
     augment,
@@ -279,3 +280,20 @@ def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys
         )
         == 2
     )
+
+
+def test_vehicles_only_validation_still_selects_checkpoints(tmp_path, windows, held_out):
+    # Simulated highway traffic has vehicles only: WSADE is NaN there, selection must not be.
+    vehicles = held_out[np.arange(held_out.batch_size)]
+    vehicles.future_category[np.isin(vehicles.future_category, (3, 4))] = 1
+    config = TrainConfig(
+        steps=12, val_every=4, **{k: v for k, v in FAST.items() if k != "val_every"}
+    )
+    summary = train(
+        "s2tnet", windows[np.arange(24)], vehicles, tmp_path / "v.pt", config, SMALL, progress=False
+    )
+    scores = [entry[SELECTION_KEY] for entry in summary["history"]]
+    assert all(math.isnan(entry["WSADE"]) for entry in summary["history"])
+    assert len(scores) == 3 and all(math.isfinite(s) for s in scores)
+    assert summary["best"][SELECTION_KEY] == min(scores)
+    assert summary["best_step"] == summary["history"][int(np.argmin(scores))]["step"]
