@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from s2t_gym.cli import positive_int
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
@@ -21,32 +22,20 @@ from s2t_gym.data.highway import (
 from s2t_gym.data.scenes import WINDOW_STEPS
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
 def add_record_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenario",
         default="highway-fast-v0",
         help=f"highway-env id ({', '.join(SCENARIOS)}, ...); default highway-fast-v0",
     )
-    parser.add_argument(
-        "--episodes", type=_positive_int, default=10, help="episodes to record (10)"
-    )
+    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes to record (10)")
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the first episode, then +1, +2, ... (0)"
     )
     parser.add_argument("--out", required=True, help="folder for the sequence files")
     parser.add_argument(
         "--max-frames",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="N",
         help=f"stop an episode after N frames (at least {WINDOW_STEPS} for one window)",
