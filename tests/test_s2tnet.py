@@ -18,6 +18,7 @@ from s2t_gym.predictors.s2tnet import (
     S2TNetPredictor,
     agent_frame,
     constant_velocity,
+    to_agent,
 )
 
 torch.set_num_threads(1)
@@ -138,10 +139,11 @@ def test_cached_step_decoding_equals_the_parallel_causal_pass(scenes):
     with torch.no_grad():
         memory, key_mask, cv, axis = _encoded(model, scenes)
         caches = [{} for _ in model.decoder]
+        cv_local, speed = to_agent(cv, axis)[:, None], cv.norm(dim=-1)[:, None, None]
         steps = cv[:, None] + 0.1
         for position in range(6):
             correction = model.decode_step(
-                memory, key_mask, steps[:, -1], cv, axis, position, caches
+                memory, key_mask, steps[:, -1], cv_local, speed, axis, position, caches
             )
             steps = torch.cat([steps, correction[:, None]], dim=1)
         parallel = model.decode(memory, key_mask, steps[:, :-1], cv, axis)

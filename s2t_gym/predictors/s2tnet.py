@@ -206,7 +206,8 @@ class MultiHeadAttention(nn.Module):
         mask: torch.Tensor | None = None,
         causal: bool = False,
     ) -> torch.Tensor:
-        """(S, L, C) queries over (S, K, C) memory (x itself if None); mask (S, 1, L|1, K) bool."""
+        """(S, L, C) queries over (S, K, C) memory (x itself if None); mask (S, 1, L|1, K)
+        bool or additive float."""
         c = x.shape[-1]
         if memory is None:
             q, k, v = self.qkv(x).chunk(3, dim=-1)  # (S, L, C) each
@@ -262,7 +263,7 @@ class SpatialSelfAttention(nn.Module):
         self.attention = MultiHeadAttention(config)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, N, T, C), mask (B, T, N, N) bool (query, key) -> (B, N, T, C)."""
+        """(B, N, T, C), additive mask (B, T, N, N) (query, key) -> (B, N, T, C)."""
         b, n, t, c = x.shape
         frames = x.transpose(1, 2).reshape(b * t, n, c)  # (B*T, N, C)
         y = self.attention(frames, mask=mask.reshape(b * t, 1, n, n))
@@ -303,8 +304,9 @@ class SeparableConvolution(nn.Module):
     def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
         """The causal convolution's output at one new position (S, 1, C), from cached inputs."""
         k = self.depthwise.kernel_size[0]
-        earlier = cache.get("conv", x.new_zeros(x.shape[0], k - 1, x.shape[2]))
-        window = torch.cat([earlier, x], dim=1)[:, -k:]  # (S, K, C), zeros before the start
+        if "conv" not in cache:
+            cache["conv"] = x.new_zeros(x.shape[0], k - 1, x.shape[2])
+        window = torch.cat([cache["conv"], x], dim=1)  # (S, K, C), zeros before the start
         cache["conv"] = window[:, 1:]
         weight = self.depthwise.weight[:, 0, :].t()  # (K, C)
         y = (window * weight).sum(dim=1, keepdim=True) + self.depthwise.bias  # (S, 1, C)
@@ -342,7 +344,7 @@ class SpatioTemporalEncoderLayer(nn.Module):
         self.dropout = nn.Dropout(config.dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, N, T, C), spatial mask (B, T, N, N) -> (B, N, T, C)."""
+        """(B, N, T, C), additive spatial mask (B, T, N, N) -> (B, N, T, C)."""
         if self.spatial is not None:
             x = self.norm_spatial(x + self.dropout(self.spatial(x, mask)))
         if self.temporal is not None:
@@ -486,7 +488,11 @@ class S2TNet(nn.Module):
         x = self.embedding(history_features(history, history_mask, self.config))  # (B, N, T, C)
         x = self.dropout(x + self.positional[:HISTORY_STEPS])
         if len(self.spatio_temporal):
+            # As an additive mask (0 or -inf), converted once rather than in every layer.
             mask = self.spatial_mask(history, history_mask)
+            mask = torch.zeros(mask.shape, dtype=x.dtype, device=x.device).masked_fill(
+                ~mask, -math.inf
+            )  # (B, T, N, N)
             for layer in self.spatio_temporal:
                 x = layer(x, mask)
         memory = x[index]  # (M, T, C)
@@ -533,23 +539,25 @@ class S2TNet(nn.Module):
         memory: torch.Tensor,
         key_mask: torch.Tensor,
         step: torch.Tensor,
-        cv: torch.Tensor,
+        cv_local: torch.Tensor,
+        speed: torch.Tensor,
         axis: torch.Tensor,
         position: int,
         caches: list[dict[str, torch.Tensor]],
     ) -> torch.Tensor:
         """``decode``'s correction (M, 2) at ``position`` from its input step (M, 2) alone.
 
-        The earlier positions live in ``caches`` (one dict per layer, filled in order), so
-        decoding 6 steps costs 6 positions, not 1 + 2 + ... + 6.
+        ``cv_local`` (M, 1, 2) is the CV velocity in the agent frames and ``speed`` (M, 1, 1)
+        its norm, the same at every position. The earlier positions live in ``caches`` (one
+        dict per layer, filled in order), so decoding 6 steps costs 6 positions, not
+        1 + 2 + ... + 6.
         """
         scale = self.config.velocity_scale
-        inputs = torch.cat([to_agent(step, axis), to_agent(cv, axis)], dim=-1)[:, None] / scale
+        inputs = torch.cat([to_agent(step, axis)[:, None], cv_local], dim=-1) / scale  # (M, 1, 4)
         positional = self.positional[HISTORY_STEPS + position]
         y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
         for layer, cache in zip(self.decoder, caches, strict=True):
             y = layer.step(y, memory, key_mask, cache)
-        speed = cv.norm(dim=-1)[:, None, None]  # (M, 1, 1)
         return to_scene(self.generator(y, speed)[:, 0], axis)
 
     def forward(
@@ -584,18 +592,21 @@ class S2TNet(nn.Module):
         last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
         first = torch.where(history_mask[index][:, -2:-1], last_step, cv)  # (M, 2)
         detached = self.training and self.config.decoder_training == "detached"
-        steps = first[:, None]  # (M, 1, 2)
         # The detached rollout runs without dropout, as the decoder's inputs will at test time.
         with (
             torch.set_grad_enabled(torch.is_grad_enabled() and not detached),
             _dropout(self, enabled=self.training and not detached),
         ):
             caches: list[dict[str, torch.Tensor]] = [{} for _ in self.decoder]
+            cv_local = to_agent(cv, axis)[:, None]  # (M, 1, 2)
+            speed = cv.norm(dim=-1)[:, None, None]  # (M, 1, 1)
+            rollout = [first]
             for position in range(FUTURE_STEPS):
                 correction = self.decode_step(
-                    memory, key_mask, steps[:, -1], cv, axis, position, caches
+                    memory, key_mask, rollout[-1], cv_local, speed, axis, position, caches
                 )  # (M, 2)
-                steps = torch.cat([steps, (base + correction)[:, None]], dim=1)
+                rollout.append(base + correction)
+            steps = torch.stack(rollout, dim=1)  # (M, 7, 2)
         if detached:
             # One parallel causal pass on the model's own rollout, with gradients.
             steps = base[:, None] + self.decode(memory, key_mask, steps[:, :-1], cv, axis)
