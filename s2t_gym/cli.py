@@ -101,7 +101,9 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
         help="registered predictor name (e.g. cv) or package.module:Class of your own",
     )
     parser.add_argument(
-        "--checkpoint", default=None, help="weights to load (default: the predictor's own)"
+        "--checkpoint",
+        default=None,
+        help="checkpoint file, or shipped weights: apolloscape (default), highway",
     )
 
 

@@ -273,3 +273,18 @@ def test_shipped_weights_beat_constant_velocity(data_dir):
         )
         scores[name] = metrics.result()["WSADE"]
     assert scores["s2tnet"] < scores["cv"]
+
+
+def test_shipped_weights_by_name(tmp_path, monkeypatch):
+    assert {"apolloscape", "heldout"} <= set(S2TNetPredictor.shipped_datasets())
+    by_name = make_predictor("s2tnet", "heldout")
+    saved = torch.load(S2TNetPredictor.shipped_weights("heldout"), weights_only=True)
+    for key, value in saved["model"].items():
+        torch.testing.assert_close(by_name.model.state_dict()[key], value, rtol=0, atol=0)
+    with pytest.raises(FileNotFoundError, match="shipped: .*apolloscape"):
+        make_predictor("s2tnet", "no_such_weights")
+    # A file of that name in the working directory wins over the shipped weights.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "heldout").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read the checkpoint"):
+        make_predictor("s2tnet", "heldout")

@@ -9,7 +9,8 @@ A learned predictor names a model class and its config dataclass. The model maps
 
 A checkpoint is a dict ``{"predictor": name, "config": asdict(config), "model": state_dict,
 ...}``; training adds its optimizer, step and RNG states so a run can resume. Shipped
-weights live in ``s2t_gym/predictors/weights/<name>_apolloscape.pt``.
+weights live in ``s2t_gym/predictors/weights/<name>_<dataset>.pt`` (``apolloscape`` is the
+default; ``load("highway")`` picks weights trained on highway-env traffic).
 """
 
 from __future__ import annotations
@@ -159,9 +160,15 @@ class LearnedPredictor(Predictor):
         save_checkpoint(path, self.checkpoint(**extra))
 
     @classmethod
-    def shipped_weights(cls) -> Path:
-        """Where the package keeps this predictor's trained ApolloScape weights."""
-        return WEIGHTS_DIR / f"{cls.name}_apolloscape.pt"
+    def shipped_weights(cls, dataset: str = "apolloscape") -> Path:
+        """Where the package keeps this predictor's weights trained on ``dataset``."""
+        return WEIGHTS_DIR / f"{cls.name}_{dataset}.pt"
+
+    @classmethod
+    def shipped_datasets(cls) -> list[str]:
+        """Names of the shipped weights of this predictor (e.g. apolloscape, highway)."""
+        prefix = f"{cls.name}_"
+        return sorted(p.stem.removeprefix(prefix) for p in WEIGHTS_DIR.glob(f"{prefix}*.pt"))
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict[str, Any], source: str = "checkpoint") -> Any:
@@ -181,8 +188,14 @@ class LearnedPredictor(Predictor):
 
     @classmethod
     def load(cls, checkpoint: str | os.PathLike[str] | None = None) -> Any:
-        """Load ``checkpoint``, or the shipped weights when it is None."""
+        """Load ``checkpoint``: a file, or the name of shipped weights (default apolloscape).
+
+        ``"highway"`` names the weights trained on highway-env traffic, where shipped.
+        """
         path = Path(checkpoint) if checkpoint is not None else cls.shipped_weights()
+        if checkpoint is not None and not path.is_file() and path.name == str(checkpoint):
+            shipped = cls.shipped_weights(str(checkpoint))
+            path = shipped if shipped.is_file() else path
         if not path.is_file():
             if checkpoint is None:
                 raise FileNotFoundError(
@@ -190,7 +203,10 @@ class LearnedPredictor(Predictor):
                     f"`s2t-gym train --predictor {cls.name} --data-dir DIR --out {path}` "
                     "or pass --checkpoint PATH"
                 )
-            raise FileNotFoundError(f"{path}: no such checkpoint file")
+            raise FileNotFoundError(
+                f"{path}: no such checkpoint file, nor shipped weights of {cls.name!r} "
+                f"(shipped: {', '.join(cls.shipped_datasets()) or 'none'})"
+            )
         try:
             data = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:
