@@ -288,3 +288,22 @@ def test_shipped_weights_by_name(tmp_path, monkeypatch):
     (tmp_path / "heldout").write_text("not a checkpoint")
     with pytest.raises(ValueError, match="cannot read the checkpoint"):
         make_predictor("s2tnet", "heldout")
+
+
+def test_highway_weights_beat_constant_velocity_on_simulated_traffic():
+    """The highway-env weights beat constant velocity on a fresh highway-fast episode."""
+    from s2t_gym.evaluation import evaluate
+
+    scores = {
+        name: evaluate(
+            make_predictor(name, checkpoint),
+            source="highway",
+            scenario="highway-fast-v0",
+            episodes=1,
+            seed=4321,
+            max_frames=30,
+            progress=False,
+        ).result()["ADEv"]
+        for name, checkpoint in (("cv", None), ("s2tnet", "highway"))
+    }
+    assert scores["s2tnet"] < scores["cv"]
