@@ -62,13 +62,7 @@ def main() -> None:
     training = load_windows(files)
     held_out = load_windows(select_files(args.data_dir, VALIDATION_FILES))
     cv = DisplacementMetrics()
-    cv.update(
-        ConstantVelocity().predict(held_out.observation()),
-        held_out.future,
-        held_out.future_mask,
-        held_out.future_category,
-        held_out.considered,
-    )
+    cv.update_scenes(ConstantVelocity().predict(held_out.observation()), held_out)
     recipe = TrainConfig(
         steps=args.steps,
         batch_size=32,

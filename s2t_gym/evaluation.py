@@ -172,13 +172,7 @@ def _play_steps(
     while limit is None or done < limit:
         scene = env.unwrapped.current_scene
         prediction = predictor.predict(observation)
-        metrics.update(
-            prediction[None],
-            scene.future,
-            scene.future_mask,
-            scene.future_category,
-            scene.considered,
-        )
+        metrics.update_scenes(prediction[None], scene)
         observation, _, terminated, truncated, _ = env.step(prediction)
         done += 1
         yield
@@ -203,11 +197,5 @@ def _play_batched(
         prediction = predictor.predict(chunk.observation())
         for i in range(chunk.batch_size):
             # One update per window, as the env path does, so that the float sums match.
-            metrics.update(
-                prediction[i : i + 1],
-                chunk.future[i : i + 1],
-                chunk.future_mask[i : i + 1],
-                chunk.future_category[i : i + 1],
-                chunk.considered[i : i + 1],
-            )
+            metrics.update_scenes(prediction[i : i + 1], chunk[i])
             yield

@@ -18,6 +18,7 @@ needs nothing else from the package.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -94,6 +95,20 @@ class DisplacementMetrics:
         batch.windows = b
         self.merge(batch)
         return batch.result()
+
+    def update_scenes(self, prediction: np.ndarray, scenes: Any) -> dict[str, float]:
+        """Score ``prediction`` (B, N, T, 2) against a scene batch's ground truth.
+
+        ``scenes`` is anything with ``future``, ``future_mask``, ``future_category`` and
+        ``considered`` arrays (a ``SceneBatch``); this module stays free of its type.
+        """
+        return self.update(
+            prediction,
+            scenes.future,
+            scenes.future_mask,
+            scenes.future_category,
+            scenes.considered,
+        )
 
     def merge(self, other: DisplacementMetrics) -> None:
         """Add another accumulator's sums and counts to this one."""

@@ -243,13 +243,7 @@ def test_shipped_weights_beat_constant_velocity(data_dir: Path) -> None:
     for name in ("cv", "grip"):
         metrics = DisplacementMetrics()
         prediction = make_predictor(name).predict(windows.observation())
-        metrics.update(
-            prediction,
-            windows.future,
-            windows.future_mask,
-            windows.future_category,
-            windows.considered,
-        )
+        metrics.update_scenes(prediction, windows)
         scores[name] = metrics.result()
     assert scores["grip"]["WSADE"] < scores["cv"]["WSADE"]
     assert scores["grip"]["WSFDE"] < scores["cv"]["WSFDE"]

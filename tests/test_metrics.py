@@ -236,3 +236,21 @@ def test_non_finite_prediction_is_an_error_only_where_scored() -> None:
     arrays["prediction"][0, 0, 3] = np.inf
     with pytest.raises(ValueError, match="non-finite"):
         DisplacementMetrics().update(**arrays)
+
+
+def test_update_scenes_reads_a_scene_batch(data_dir):
+    from s2t_gym.data import load_windows, select_files
+    from s2t_gym.predictors import make_predictor
+
+    windows = load_windows(select_files(data_dir, ["result_9048_1_frame.txt"]))
+    prediction = make_predictor("cv").predict(windows.observation())
+    direct, by_scene = DisplacementMetrics(), DisplacementMetrics()
+    direct.update(
+        prediction,
+        windows.future,
+        windows.future_mask,
+        windows.future_category,
+        windows.considered,
+    )
+    assert by_scene.update_scenes(prediction, windows) == direct.result()
+    assert by_scene.result() == direct.result()

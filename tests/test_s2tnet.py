@@ -264,13 +264,7 @@ def test_shipped_weights_beat_constant_velocity(data_dir):
     for name in ("cv", "s2tnet"):
         metrics = DisplacementMetrics()
         prediction = make_predictor(name).predict(windows.observation())
-        metrics.update(
-            prediction,
-            windows.future,
-            windows.future_mask,
-            windows.future_category,
-            windows.considered,
-        )
+        metrics.update_scenes(prediction, windows)
         scores[name] = metrics.result()["WSADE"]
     assert scores["s2tnet"] < scores["cv"]
 

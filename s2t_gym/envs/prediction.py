@@ -218,13 +218,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise ResetNeeded("call reset() before step(): no episode is running")
         prediction = self._check_action(action)
         metrics = DisplacementMetrics()
-        metrics.update(
-            prediction[None],
-            scene.future,
-            scene.future_mask,
-            scene.future_category,
-            scene.considered,
-        )
+        metrics.update_scenes(prediction[None], scene)
         error = metrics.weighted_error()
         info = self._window_info(self._index) | _score_info(metrics) | {"weighted_error": error}
         self._scored = (scene, prediction)
