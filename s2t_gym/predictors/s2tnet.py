@@ -233,11 +233,11 @@ class MultiHeadAttention(nn.Module):
 
     def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
         """Causal self-attention of one new position (S, 1, C) over the cached earlier ones."""
-        q, k, v = (self._heads(t) for t in self.qkv(x).chunk(3, dim=-1))  # (S, H, 1, C/H)
+        q, k, v = self.qkv(x).view(x.shape[0], 1, 3, self.heads, -1).unbind(2)  # (S, 1, H, C/H)
         if "k" in cache:
-            k, v = torch.cat([cache["k"], k], dim=2), torch.cat([cache["v"], v], dim=2)
-        cache["k"], cache["v"] = k, v
-        return self._attend(q, k, v, None)
+            k, v = torch.cat([cache["k"], k], dim=1), torch.cat([cache["v"], v], dim=1)
+        cache["k"], cache["v"] = k, v  # (S, L, H, C/H)
+        return self._attend_one(q, k, v, None)
 
     def step_memory(
         self,
@@ -246,13 +246,31 @@ class MultiHeadAttention(nn.Module):
         mask: torch.Tensor,
         cache: dict[str, torch.Tensor],
     ) -> torch.Tensor:
-        """Attention of (S, 1, C) over a fixed memory whose projections are computed once."""
-        c = x.shape[-1]
+        """Attention of (S, 1, C) over a fixed memory (S, K, C) with key mask (S, 1, 1, K)
+        bool, whose projections are computed once."""
+        s, _, c = x.shape
         if "memory_k" not in cache:
-            k, v = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:]).chunk(2, dim=-1)
-            cache["memory_k"], cache["memory_v"] = self._heads(k), self._heads(v)
-        q = self._heads(F.linear(x, self.qkv.weight[:c], self.qkv.bias[:c]))
-        return self._attend(q, cache["memory_k"], cache["memory_v"], mask)
+            kv = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:])
+            cache["memory_k"], cache["memory_v"] = kv.view(
+                s, -1, 2, self.heads, c // self.heads
+            ).unbind(2)
+            additive = torch.zeros(mask.shape, dtype=x.dtype, device=x.device)
+            cache["memory_mask"] = additive.masked_fill(~mask, -math.inf).view(s, -1, 1)
+            cache["query_weight"], cache["query_bias"] = self.qkv.weight[:c], self.qkv.bias[:c]
+        q = F.linear(x, cache["query_weight"], cache["query_bias"]).view(s, 1, self.heads, -1)
+        return self._attend_one(q, cache["memory_k"], cache["memory_v"], cache["memory_mask"])
+
+    def _attend_one(
+        self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """One query (S, 1, H, C/H) over keys and values (S, K, H, C/H), additive mask
+        (S, K, 1) -> (S, 1, C). Broadcast products: the attention kernels are slow on
+        thousands of 1 x K problems."""
+        scores = (q * k).sum(-1) * q.shape[-1] ** -0.5  # (S, K, H)
+        if mask is not None:
+            scores = scores + mask
+        y = (scores.softmax(dim=1)[..., None] * v).sum(dim=1)  # (S, H, C/H)
+        return self.out(y.flatten(1)[:, None])
 
 
 class SpatialSelfAttention(nn.Module):
@@ -280,9 +298,11 @@ class TemporalConvolution(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, N, T, C) -> (B, N, T, C)."""
-        b, n, t, c = x.shape
-        y = self.conv(x.reshape(b * n, t, c).transpose(1, 2))  # (B*N, C, T)
-        return F.relu(y).transpose(1, 2).reshape(b, n, t, c)
+        k = self.conv.kernel_size[0]
+        padded = F.pad(x, (0, 0, k // 2, (k - 1) // 2))  # (B, N, T + K - 1, C)
+        # One matmul over the K-frame windows: a small CPU convolution call costs far more.
+        windows = padded.unfold(2, k, 1).flatten(3)  # (B, N, T, C*K)
+        return F.relu(F.linear(windows, self.conv.weight.flatten(1), self.conv.bias))
 
 
 class SeparableConvolution(nn.Module):
@@ -290,7 +310,7 @@ class SeparableConvolution(nn.Module):
 
     def __init__(self, config: S2TNetConfig, causal: bool) -> None:
         super().__init__()
-        k = config.sc_kernel
+        k = self.kernel = config.sc_kernel
         self.padding = (k - 1, 0) if causal else (k // 2, (k - 1) // 2)
         self.depthwise = nn.Conv1d(config.d_model, config.d_model, k, groups=config.d_model)
         self.expand = nn.Linear(config.d_model, config.ffn_dim)
@@ -298,14 +318,14 @@ class SeparableConvolution(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(S, L, C) -> (S, L, C)."""
-        y = self.depthwise(F.pad(x.transpose(1, 2), self.padding)).transpose(1, 2)  # (S, L, C)
+        windows = F.pad(x, (0, 0, *self.padding)).unfold(1, self.kernel, 1)  # (S, L, C, K)
+        y = (windows * self.depthwise.weight[:, 0]).sum(-1) + self.depthwise.bias  # (S, L, C)
         return self.project(F.relu(self.expand(y)))
 
     def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
         """The causal convolution's output at one new position (S, 1, C), from cached inputs."""
-        k = self.depthwise.kernel_size[0]
         if "conv" not in cache:
-            cache["conv"] = x.new_zeros(x.shape[0], k - 1, x.shape[2])
+            cache["conv"] = x.new_zeros(x.shape[0], self.kernel - 1, x.shape[2])
         window = torch.cat([cache["conv"], x], dim=1)  # (S, K, C), zeros before the start
         cache["conv"] = window[:, 1:]
         weight = self.depthwise.weight[:, 0, :].t()  # (K, C)
