@@ -57,7 +57,7 @@ COMMANDS: dict[str, Command] = {
         "simulate highway-env traffic and write ApolloScape-format sequence files",
     ),
     "train": Command(
-        "s2t_gym.training",
+        "s2t_gym.train_command",
         "add_train_arguments",
         "run_train",
         "train a learned predictor on ApolloScape windows (resumable; runs under torchrun)",

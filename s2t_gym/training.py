@@ -30,14 +30,11 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from s2t_gym.data.apolloscape import load_windows, select_files, train_files
 from s2t_gym.data.scenes import SceneBatch
-from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.metrics import CATEGORY_WEIGHTS, DisplacementMetrics
 from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import (
     LearnedPredictor,
-    config_from_dict,
     rotate_history,
     rotate_xy,
     save_checkpoint,
@@ -395,14 +392,16 @@ def train(
                 )
                 publish(scores)
                 logger.info(
-                    "step %d loss %.4f val WSADE %.4f WSFDE %.4f",
+                    "step %d loss %.4f val WSADE %.4f WSFDE %.4f %s %.4f",
                     step,
                     loss_value,
                     scores["WSADE"],
                     scores["WSFDE"],
+                    SELECTION_KEY,
+                    scores[SELECTION_KEY],
                 )
                 if writer is not None:
-                    for key in ("WSADE", "WSFDE", "ADEv", "ADEp", "ADEb"):
+                    for key in ("WSADE", "WSFDE", "ADEv", "ADEp", "ADEb", SELECTION_KEY):
                         writer.add_scalar(f"val/{key}", scores[key], step)
             elif validation is None and step % config.checkpoint_every == 0:
                 publish(None)
@@ -450,172 +449,3 @@ def _progress(start: int, total: int, enabled: bool) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, initial=start, disable=not enabled, mininterval=5.0, desc="train")
-
-
-_HELP = {
-    "steps": "optimizer steps in all (the schedule's length)",
-    "batch_size": "windows per step and process",
-    "loss": "l2 (Euclidean distance, the metric's), mse (its square, the paper's) or l1 "
-    "(the public code's)",
-    "target": "loss on future positions or on per-step displacements",
-    "category_weights": "weight each point by metric weight / frequency of its category",
-    "rotate": "random rotation of every scene",
-    "warmup": "Noam warm-up steps",
-    "lr_scale": "factor on the Noam learning rate",
-    "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",
-    "lr": "learning rate of the constant schedule",
-    "decay_steps": "linear decay of the rate to zero over the last N steps",
-    "ema_decay": "moving average of the weights that is validated and saved (0: off)",
-    "grad_clip": "clip the gradient norm (0: off)",
-    "val_every": "steps between validations",
-    "val_rotations": "test-time rotations averaged in validation",
-    "checkpoint_every": "steps between resumable checkpoints",
-    "seed": "seed of every random choice",
-}
-
-
-def add_train_arguments(parser: Any) -> None:
-    """Options of ``s2t-gym train`` (one per ``TrainConfig`` field, plus data and output)."""
-    from s2t_gym.cli import finite_float, positive_int
-
-    parser.add_argument("--predictor", required=True, help="learned predictor to train (s2tnet)")
-    parser.add_argument(
-        "--data-dir", default=None, help="ApolloScape folder ($S2T_APOLLOSCAPE_DIR)"
-    )
-    parser.add_argument(
-        "--train-files",
-        nargs="+",
-        default=None,
-        metavar="F",
-        help="training sequences (default: every file not in --val-files)",
-    )
-    parser.add_argument(
-        "--val-files",
-        nargs="+",
-        default=None,
-        metavar="F",
-        help="held-out sequences (default: the fixed split; 'none': no validation)",
-    )
-    parser.add_argument("--out", required=True, help="checkpoint of the best (or last) model")
-    parser.add_argument(
-        "--minutes",
-        type=finite_float,
-        default=None,
-        help="stop after this wall-clock time (resumable)",
-    )
-    parser.add_argument(
-        "--resume", action="store_true", help="continue from <out>.state.pt if it exists"
-    )
-    parser.add_argument("--log-dir", default=None, help="TensorBoard folder (default: <out>.logs)")
-    parser.add_argument(
-        "--threads",
-        type=positive_int,
-        default=None,
-        help="torch threads per process (default: cores / processes)",
-    )
-    parser.add_argument(
-        "--device",
-        default="cpu",
-        help="cpu (the documented recipe) or cuda (one GPU per process)",
-    )
-    parser.add_argument(
-        "--set",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="model config fields, e.g. temporal_encoder=False sublayer=fc",
-    )
-    for field in dataclasses.fields(TrainConfig):
-        flag = "--" + field.name.replace("_", "-")
-        if field.type in ("bool", bool):
-            parser.add_argument(
-                flag, action=argparse_bool(), default=field.default, help=_HELP[field.name]
-            )
-        else:
-            kind = {"int": positive_int, "float": finite_float}.get(str(field.type), str)
-            if field.name in ("decay_steps",):
-                kind = int
-            parser.add_argument(
-                flag,
-                type=kind,
-                default=field.default,
-                help=f"{_HELP[field.name]} ({field.default})",
-            )
-
-
-def argparse_bool() -> Any:
-    import argparse
-
-    return argparse.BooleanOptionalAction
-
-
-def parse_model_settings(cls: type[LearnedPredictor], settings: list[str]) -> Any:
-    """The model config from ``KEY=VALUE`` strings (values as Python literals)."""
-    import ast
-
-    values: dict[str, Any] = {}
-    for item in settings:
-        key, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            values[key] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            values[key] = text
-    return config_from_dict(cls.config_class, values)
-
-
-def run_train(args: Any) -> int:
-    """``s2t-gym train``: load the files, train, print the best validation scores."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
-    device = torch.device(args.device)
-    if device.type == "cuda":
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(device)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    cls = predictor_class(args.predictor)
-    if not (isinstance(cls, type) and issubclass(cls, LearnedPredictor)):
-        raise ValueError(f"predictor {args.predictor!r} is not a learned predictor")
-    model_config = parse_model_settings(cls, args.set)
-    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    val_names = list(VALIDATION_FILES) if args.val_files is None else args.val_files
-    val_names = [] if [n.lower() for n in val_names] == ["none"] else val_names
-    val_paths = select_files(args.data_dir, val_names) if val_names else []
-    if args.train_files is None:
-        held = {p.name for p in val_paths}
-        train_paths = [p for p in train_files(args.data_dir) if p.name not in held]
-    else:
-        train_paths = select_files(args.data_dir, args.train_files)
-    logger.info("training on %d files, validating on %d", len(train_paths), len(val_paths))
-    summary = train(
-        args.predictor,
-        load_windows(train_paths),
-        load_windows(val_paths) if val_paths else None,
-        args.out,
-        config,
-        model_config,
-        resume=args.resume,
-        minutes=args.minutes,
-        log_dir=args.log_dir or f"{args.out}.logs",
-        device=device,
-    )
-    if int(os.environ.get("RANK", "0")) == 0:
-        best = summary["best"]
-        scores = (
-            f"best WSADE {best['WSADE']:.4f} WSFDE {best['WSFDE']:.4f} "
-            f"(over the categories present {best.get(SELECTION_KEY, float('nan')):.4f})"
-            f" at step {summary['best_step']}"
-            if best
-            else "no validation"
-        )
-        print(
-            f"trained {summary['step']} steps in {summary['seconds']:.0f} s; {scores}; "
-            f"wrote {args.out}"
-        )
-    if world > 1:
-        dist.destroy_process_group()
-    return 0
