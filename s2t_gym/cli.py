@@ -103,7 +103,8 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint",
         default=None,
-        help="checkpoint file, or shipped weights: apolloscape (default), highway",
+        help="checkpoint file, or shipped weights: apolloscape, highway (default: those "
+        "trained on --source's traffic)",
     )
 
 
@@ -223,7 +224,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from s2t_gym.evaluation import evaluate
     from s2t_gym.predictors import make_predictor
 
-    predictor = make_predictor(args.predictor, args.checkpoint)
+    predictor = make_predictor(args.predictor, args.checkpoint, traffic=args.source)
     # Only the options given reach the source's config, so that a source without files or
     # strides (a simulator) gets no ApolloScape defaults and rejects ApolloScape options.
     given = {

@@ -43,7 +43,8 @@ def evaluate(
     """Score ``predictor`` on every window of an env's episodes with the official metric.
 
     Args:
-        predictor: a ``Predictor``, or a registered name (``"cv"``) built with its defaults.
+        predictor: a ``Predictor``, or a registered name (``"cv"``) built with its defaults
+            (a learned one with its shipped weights for ``source``'s traffic).
         env_or_config: a prediction env (``gymnasium.make(...)`` or ``PredictionEnv``), or a
             config / dict of options for ``PredictionEnv(source, config)``; None: defaults.
         source: the source to build the env from when no env is given.
@@ -66,7 +67,7 @@ def evaluate(
         The run's accumulator: ``.result()`` gives WSADE, ADEv, ... and counts.
     """
     if isinstance(predictor, str):
-        predictor = make_predictor(predictor)
+        predictor = make_predictor(predictor, traffic=source)
     if max_windows is not None:
         check_int("evaluate", "max_windows", max_windows, 1)
     check_int("evaluate", "batch_size", batch_size, 1)

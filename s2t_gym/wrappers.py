@@ -88,7 +88,8 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
       ``policy_frequency`` 2 and a ``simulation_frequency`` that is a multiple of 2;
       ``s2t_gym.data.highway.make_highway_env(scenario)`` makes one.
     * ``predictor``: a registered predictor name (``"cv"``, ``"s2tnet"``, ...) or a
-      ``Predictor``; ``checkpoint``: its weights when given by name.
+      ``Predictor``; ``checkpoint``: its weights when given by name (default: the shipped
+      weights trained on highway-env traffic, where they exist).
     * ``num_vehicles=5``, ``max_distance=100.0``, ``normalize=True``,
       ``score_online=True``, ``observation_bound=1.0`` (highway-env's Kinematics
       observation is normalised and clipped to [-1, 1]).
@@ -140,7 +141,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         _check_positive("max_distance", max_distance)
         _check_positive("observation_bound", observation_bound)
         if isinstance(predictor, str):
-            predictor = make_predictor(predictor, checkpoint)
+            predictor = make_predictor(predictor, checkpoint, traffic="highway")
         elif not isinstance(predictor, Predictor):
             raise TypeError(
                 f"predictor: expected a registered name or a Predictor, got {predictor!r}"

@@ -284,6 +284,26 @@ def test_shipped_weights_by_name(tmp_path, monkeypatch):
         make_predictor("s2tnet", "heldout")
 
 
+def _same_weights(predictor, dataset):
+    saved = torch.load(S2TNetPredictor.shipped_weights(dataset), weights_only=True)["model"]
+    return all(torch.equal(predictor.model.state_dict()[k], v) for k, v in saved.items())
+
+
+def test_default_weights_follow_the_traffic():
+    """Without a checkpoint, highway traffic gets the highway weights, ApolloScape its own."""
+    from s2t_gym.data.highway import make_highway_env
+    from s2t_gym.wrappers import PredictiveFeatureWrapper
+
+    assert _same_weights(make_predictor("s2tnet"), "apolloscape")
+    assert _same_weights(make_predictor("s2tnet", traffic="highway"), "highway")
+    assert not _same_weights(make_predictor("s2tnet", traffic="highway"), "apolloscape")
+    assert _same_weights(make_predictor("s2tnet", "apolloscape", traffic="highway"), "apolloscape")
+    wrapper = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0"), "s2tnet")
+    assert _same_weights(wrapper.predictor, "highway")
+    with pytest.warns(UserWarning, match="no s2tnet weights trained on 'roundabout'"):
+        assert _same_weights(make_predictor("s2tnet", traffic="roundabout"), "apolloscape")
+
+
 def test_highway_weights_beat_constant_velocity_on_simulated_traffic():
     """The highway-env weights beat constant velocity on a fresh highway-fast episode."""
     from s2t_gym.evaluation import evaluate

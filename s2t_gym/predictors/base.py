@@ -71,6 +71,11 @@ class Predictor(ABC):
         """(B, N, 6, 6) float32, (B, N, 6) bool, (B, N) int64 -> (B, N, 6, 2) float32."""
 
     @classmethod
+    def default_checkpoint(cls, traffic: str) -> str | None:
+        """The checkpoint ``make_predictor`` loads for ``traffic`` when none is named."""
+        return None
+
+    @classmethod
     def load(cls, checkpoint: str | None = None) -> Predictor:
         """The predictor from a checkpoint, or its default (shipped weights, if learned)."""
         if checkpoint is not None:
@@ -116,6 +121,13 @@ def predictor_class(name: str) -> type[Predictor]:
     )
 
 
-def make_predictor(name: str, checkpoint: str | None = None) -> Predictor:
-    """Build a registered predictor by name, from ``checkpoint`` or its default weights."""
-    return predictor_class(name).load(checkpoint)
+def make_predictor(
+    name: str, checkpoint: str | None = None, *, traffic: str = "apolloscape"
+) -> Predictor:
+    """Build a registered predictor by name, from ``checkpoint`` or its default weights.
+
+    Without a checkpoint, a learned predictor loads the shipped weights trained on
+    ``traffic`` ("apolloscape" or "highway"), where they exist.
+    """
+    cls = predictor_class(name)
+    return cls.load(checkpoint if checkpoint is not None else cls.default_checkpoint(traffic))

@@ -19,6 +19,7 @@ import dataclasses
 import math
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -163,6 +164,18 @@ class LearnedPredictor(Predictor):
     def shipped_weights(cls, dataset: str = "apolloscape") -> Path:
         """Where the package keeps this predictor's weights trained on ``dataset``."""
         return WEIGHTS_DIR / f"{cls.name}_{dataset}.pt"
+
+    @classmethod
+    def default_checkpoint(cls, traffic: str) -> str | None:
+        """The shipped weights trained on ``traffic``; the ApolloScape ones where there are none."""
+        if traffic == "apolloscape" or traffic in cls.shipped_datasets():
+            return traffic
+        warnings.warn(
+            f"no {cls.name} weights trained on {traffic!r} traffic are shipped; using the "
+            "ApolloScape ones (pass a checkpoint to choose)",
+            stacklevel=3,
+        )
+        return "apolloscape"
 
     @classmethod
     def shipped_datasets(cls) -> list[str]:
