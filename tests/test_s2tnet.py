@@ -16,6 +16,8 @@ from s2t_gym.predictors.s2tnet import (
     S2TNet,
     S2TNetConfig,
     S2TNetPredictor,
+    SeparableConvolution,
+    TemporalConvolution,
     agent_frame,
     constant_velocity,
     to_agent,
@@ -160,6 +162,22 @@ def test_training_pass_matches_inference_without_dropout(scenes, sublayer):
     training = model.train()(*inputs(scenes))
     assert training.requires_grad
     torch.testing.assert_close(training.detach(), inference, atol=1e-4, rtol=0)
+
+
+def test_convolutions_equal_torch_convolutions():
+    """The frame-window matmuls compute the modules' own Conv1d (padded, or causal)."""
+    torch.manual_seed(0)
+    config = S2TNetConfig()
+    x = torch.randn(3, 5, 6, config.d_model)  # (B, N, T, C)
+    tcn = TemporalConvolution(config)
+    expected = torch.relu(tcn.conv(x.flatten(0, 1).transpose(1, 2))).transpose(1, 2)
+    torch.testing.assert_close(tcn(x), expected.unflatten(0, (3, 5)))
+    for causal, padding in ((False, (1, 1)), (True, (2, 0))):
+        sc = SeparableConvolution(config, causal=causal)
+        y = torch.nn.functional.pad(x[0].transpose(1, 2), padding)
+        depthwise = sc.depthwise(y).transpose(1, 2)  # (N, T, C)
+        expected = sc.project(torch.relu(sc.expand(depthwise)))
+        torch.testing.assert_close(sc(x[0]), expected)
 
 
 def test_encoder_runs_once_per_prediction(scenes):
