@@ -8,9 +8,10 @@ held-out training runs leave out). A predictor joins the table once it is regist
 weights load (shipped weights by default, or ``--checkpoint``); one that cannot be built is
 listed with the reason instead of a row, and the command then exits with code 1.
 
-Shipped weights are usually trained on all 53 files, held-out ones included: a learned
-predictor scored with them gets a warning and its row is marked, since only weights of a
-held-out run (``--checkpoint NAME=PATH``) give a fair row here.
+Shipped weights are usually trained on all 53 files, held-out ones included. Checkpoints
+name the files they were trained on: a learned predictor whose weights saw a held-out file,
+or whose checkpoint does not say (older ones), gets a warning and its row is marked, since
+only weights of a held-out run (``--checkpoint NAME=PATH``) give a fair row here.
 """
 
 from __future__ import annotations
@@ -41,6 +42,13 @@ def _checkpoints(pairs: list[str]) -> dict[str, str]:
     return out
 
 
+def held_out_files_seen(predictor: LearnedPredictor) -> int | None:
+    """How many ``VALIDATION_FILES`` the predictor's weights were trained on; None: unknown."""
+    if predictor.train_files is None:
+        return None
+    return len(set(predictor.train_files) & set(VALIDATION_FILES))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--predictors", nargs="+", default=["cv"], metavar="NAME")
@@ -51,20 +59,23 @@ def main() -> int:
     args = parser.parse_args()
     checkpoints = _checkpoints(args.checkpoint)
 
-    rows, seconds, unavailable, shipped = {}, {}, {}, set()
+    rows, seconds, unavailable, seen_files = {}, {}, {}, {}
     for name in args.predictors:
         try:
             predictor = make_predictor(name, checkpoints.get(name))
         except (ValueError, OSError) as error:
             unavailable[name] = str(error).splitlines()[0]
             continue
-        if isinstance(predictor, LearnedPredictor) and name not in checkpoints:
-            print(
-                f"warning: {name} runs with its shipped weights, which may have been trained on "
-                f"the held-out files; pass --checkpoint {name}=<held-out weights> for a fair row",
-                file=sys.stderr,
-            )
-            shipped.add(name)
+        if isinstance(predictor, LearnedPredictor):
+            seen = seen_files[name] = held_out_files_seen(predictor)
+            if seen != 0:
+                which = "an unknown number of" if seen is None else str(seen)
+                print(
+                    f"warning: {name}'s weights were trained on {which} of the "
+                    f"{len(VALIDATION_FILES)} held-out files; pass --checkpoint "
+                    f"{name}=<held-out weights> for a fair row",
+                    file=sys.stderr,
+                )
         start = time.perf_counter()
         metrics = evaluate(
             predictor,
@@ -79,7 +90,10 @@ def main() -> int:
 
     print(f"Held-out sequences: {len(VALIDATION_FILES)} files, stride {args.stride}; {machine()}")
     if rows:
-        print(format_table({f"{n} (shipped)" if n in shipped else n: r for n, r in rows.items()}))
+        unfair = {n for n, seen in seen_files.items() if seen != 0}
+        print(
+            format_table({f"{n} (not held out)" if n in unfair else n: r for n, r in rows.items()})
+        )
         for name, result in rows.items():
             print(f"{name}: {format_counts(result)}; {seconds[name]:.1f} s")
     for name, reason in unavailable.items():
@@ -97,7 +111,7 @@ def main() -> int:
                     **result,
                     "seconds": seconds[name],
                     "checkpoint": checkpoints.get(name),
-                    "shipped_weights": name in shipped,
+                    "held_out_files_seen": seen_files.get(name, 0),
                 }
                 for name, result in rows.items()
             },

@@ -301,6 +301,7 @@ def train(
     else:
         trained = model
     data = WindowSet(train_windows)
+    train_files = sorted({Path(str(source)).name for source in train_windows.source})
     validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
     weights = category_weights(data.windows).to(device) if config.category_weights else None
     d_model = int(getattr(model_config, "d_model", 32))
@@ -336,7 +337,7 @@ def train(
         ):
             if scores is not None:
                 summary["best"], summary["best_step"] = scores, step
-            cls(model_config, copy.deepcopy(final)).save(
+            cls(model_config, copy.deepcopy(final), train_files=train_files).save(
                 out, train_config=dataclasses.asdict(config), step=step, scores=scores
             )
 

@@ -147,6 +147,7 @@ def test_training_lowers_the_loss_and_writes_loadable_checkpoints(tmp_path, wind
     assert summary["step"] == 40 and len(summary["history"]) == 4
     predictor = make_predictor("s2tnet", str(tmp_path / "m.pt"))
     assert predictor.config == SMALL
+    assert predictor.train_files == ["result_9048_3_frame.txt"]
     state = torch.load(tmp_path / "m.pt.state.pt", weights_only=True)
     assert state["step"] == 40 and state["optimizer"]["state"]
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "logs"))

@@ -99,6 +99,7 @@ class LearnedPredictor(Predictor):
         config: Any = None,
         model: nn.Module | None = None,
         test_rotations: int | None = None,
+        train_files: list[str] | None = None,
     ) -> None:
         self.config = config if config is not None else self.config_class()
         self.model = model if model is not None else self.model_class(self.config)
@@ -107,6 +108,8 @@ class LearnedPredictor(Predictor):
         if rotations < 1:
             raise ValueError(f"test_rotations must be at least 1, got {rotations}")
         self.test_rotations = rotations
+        self.train_files = train_files
+        """Names of the sequence files the weights were trained on; None where unknown."""
 
     @torch.inference_mode()
     def predict_tensors(
@@ -153,6 +156,7 @@ class LearnedPredictor(Predictor):
             "config": dataclasses.asdict(self.config),
             "model": self.model.state_dict(),
             "test_rotations": self.test_rotations,
+            "train_files": self.train_files,
             **extra,
         }
 
@@ -197,7 +201,7 @@ class LearnedPredictor(Predictor):
             model.load_state_dict(checkpoint["model"])
         except RuntimeError as error:
             raise ValueError(f"{source}: weights do not fit {cls.name}'s model: {error}") from error
-        return cls(config, model, checkpoint.get("test_rotations"))
+        return cls(config, model, checkpoint.get("test_rotations"), checkpoint.get("train_files"))
 
     @classmethod
     def load(cls, checkpoint: str | os.PathLike[str] | None = None) -> Any:
