@@ -2,6 +2,7 @@
 
     python benchmarks/rl.py [--short] [--features none cv s2tnet] [--seeds 0 1 2]
                             [--timesteps 20000] [--eval-episodes 10] [--json OUT]
+                            [--ppo KEY=VALUE ...]
 
 Every feature set trains PPO (``MultiInputPolicy``, same hyper-parameters, same budget) from
 each seed on highway-fast-v0 at 2 Hz decisions (``make_highway_env``), then drives
@@ -25,6 +26,7 @@ pipeline; its numbers say nothing about whether forecasts help.
 from __future__ import annotations
 
 import argparse
+import ast
 import statistics
 import time
 from pathlib import Path
@@ -89,11 +91,13 @@ def drive(env: gym.Env, policy: Any, episodes: int) -> dict[str, float]:
     }
 
 
-def train_and_evaluate(features: str, seed: int, timesteps: int, episodes: int) -> dict:
+def train_and_evaluate(
+    features: str, seed: int, timesteps: int, episodes: int, ppo: dict[str, Any]
+) -> dict:
     from stable_baselines3 import PPO
 
     env = make_env(features)
-    model = PPO("MultiInputPolicy", env, seed=seed, device="cpu", verbose=0, **PPO_SETTINGS)
+    model = PPO("MultiInputPolicy", env, seed=seed, device="cpu", verbose=0, **ppo)
     start = time.perf_counter()
     model.learn(total_timesteps=timesteps)
     train_s = time.perf_counter() - start
@@ -103,6 +107,20 @@ def train_and_evaluate(features: str, seed: int, timesteps: int, episodes: int) 
 
     scores = drive(make_env(features), policy, episodes)
     return {"seed": seed, "train_seconds": train_s, **scores}
+
+
+def parse_settings(items: list[str], parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as a dict; values are Python literals (``[256, 256]``, ``0.01``)."""
+    settings = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            parser.error(f"--ppo {item!r}: expected KEY=VALUE")
+        try:
+            settings[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            parser.error(f"--ppo {item!r}: {text!r} is not a Python literal")
+    return settings
 
 
 def summarise(runs: list[dict]) -> dict[str, float]:
@@ -122,7 +140,15 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=None)
     parser.add_argument("--short", action="store_true", help="2 seeds, 1024 steps, 3 episodes")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    parser.add_argument(
+        "--ppo",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="PPO settings over the defaults, e.g. ent_coef=0.01 n_epochs=10 (Python literals)",
+    )
     args = parser.parse_args()
+    ppo = {**PPO_SETTINGS, **parse_settings(args.ppo, parser)}
     seeds = args.seeds or ([0, 1] if args.short else [0, 1, 2])
     timesteps = args.timesteps or (1024 if args.short else 20_000)
     episodes = args.eval_episodes or (3 if args.short else 10)
@@ -155,7 +181,7 @@ def main() -> None:
                 "timesteps": timesteps,
                 "seeds": seeds,
                 "eval_episodes": episodes,
-                "ppo": PPO_SETTINGS,
+                "ppo": ppo,
                 "complete": complete,
                 "wall_seconds": time.perf_counter() - start,
                 "results": results,
@@ -167,7 +193,7 @@ def main() -> None:
     for name in features:
         per_seed[name] = []
         for seed in seeds:
-            run = train_and_evaluate(name, seed, timesteps, episodes)
+            run = train_and_evaluate(name, seed, timesteps, episodes, ppo)
             per_seed[name].append(run)
             print(
                 f"{name} seed {seed}: return {run['return']:.2f}, collisions "
