@@ -47,12 +47,15 @@ IDLE = 1
 PPO_SETTINGS = {
     "n_steps": 256,
     "batch_size": 64,
-    "n_epochs": 5,
+    "n_epochs": 10,
     "learning_rate": 5e-4,
     "gamma": 0.8,
-    "policy_kwargs": {"net_arch": [64, 64]},
+    "ent_coef": 0.01,
+    "policy_kwargs": {"net_arch": [256, 256]},
 }
-"""highway-env's suggested PPO settings (gamma 0.8, short horizons), smaller nets."""
+"""highway-env's suggested PPO settings (gamma 0.8, 10 epochs, 256 x 256 nets) plus a small
+entropy bonus: with 5 epochs, 64 x 64 nets and no bonus, 20000 steps gave agents that press
+one action in every state."""
 
 
 def make_env(features: str) -> gym.Env:
