@@ -249,24 +249,10 @@ def test_shipped_weights_beat_constant_velocity(data_dir: Path) -> None:
     assert scores["grip"]["WSFDE"] < scores["cv"]["WSFDE"]
 
 
-def test_highway_weights_are_the_default_on_highway_traffic_and_beat_cv() -> None:
+def test_highway_weights_are_the_default_on_highway_traffic_and_beat_cv(highway_scores) -> None:
     """The highway-env weights load for highway traffic and beat CV on a fresh episode."""
-    from s2t_gym.evaluation import evaluate
-
     shipped = torch.load(GripPredictor.shipped_weights("highway"), weights_only=True)["model"]
     highway = make_predictor("grip", traffic="highway")
     assert all(torch.equal(highway.model.state_dict()[k], v) for k, v in shipped.items())
-    scores = {
-        name: evaluate(
-            name,
-            source="highway",
-            scenario="highway-fast-v0",
-            episodes=1,
-            seed=4321,
-            max_frames=30,
-            progress=False,
-        ).result()
-        for name in ("cv", "grip")
-    }
-    assert scores["grip"]["ADEv"] < scores["cv"]["ADEv"]
-    assert scores["grip"]["FDEv"] < scores["cv"]["FDEv"]
+    assert highway_scores("grip")["ADEv"] < highway_scores("cv")["ADEv"]
+    assert highway_scores("grip")["FDEv"] < highway_scores("cv")["FDEv"]

@@ -322,20 +322,6 @@ def test_default_weights_follow_the_traffic():
         assert _same_weights(make_predictor("s2tnet", traffic="roundabout"), "apolloscape")
 
 
-def test_highway_weights_beat_constant_velocity_on_simulated_traffic():
-    """The highway-env weights beat constant velocity on a fresh highway-fast episode."""
-    from s2t_gym.evaluation import evaluate
-
-    scores = {
-        name: evaluate(
-            make_predictor(name, checkpoint),
-            source="highway",
-            scenario="highway-fast-v0",
-            episodes=1,
-            seed=4321,
-            max_frames=30,
-            progress=False,
-        ).result()["ADEv"]
-        for name, checkpoint in (("cv", None), ("s2tnet", "highway"))
-    }
-    assert scores["s2tnet"] < scores["cv"]
+def test_highway_weights_beat_constant_velocity_on_simulated_traffic(highway_scores):
+    """The highway-env weights (the default there) beat CV on a fresh highway-fast episode."""
+    assert highway_scores("s2tnet")["ADEv"] < highway_scores("cv")["ADEv"]
