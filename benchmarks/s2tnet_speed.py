@@ -1,6 +1,7 @@
 """S2TNet speed on this machine: inference throughput and latency, FLOPs, training step.
 
-Usage: python benchmarks/s2tnet_speed.py [--data-dir DIR] [--checkpoint PT] [--json OUT]
+Usage: python benchmarks/s2tnet_speed.py [--data-dir DIR] [--checkpoint PT] [--threads N]
+                                        [--compile] [--json OUT]
 
 Windows are the held-out files' (``VALIDATION_FILES``, stride 1), padded per batch.
 Figures, each for 1 and for 4 test-time rotations (the shipped default):
@@ -10,6 +11,9 @@ Figures, each for 1 and for 4 test-time rotations (the shipped default):
 * FLOPs per window (``torch.utils.flop_counter``) and the achieved fraction of the rate of a
   1024 x 1024 float32 matmul measured in the same run;
 * one training step at batch 64 (forward with the detached rollout, backward, Adam).
+
+``--compile`` adds the same throughput and latency through ``S2TNetPredictor.compile()``
+(``torch.compile``), after a warm-up pass whose wall time (compiling included) is reported.
 """
 
 from __future__ import annotations
@@ -111,6 +115,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="weights (default: shipped/untrained)")
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--max-windows", type=int, default=None, help="a quick check only")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -145,31 +150,51 @@ def main() -> None:
                 "flops_per_window": flops,
                 "fraction_of_matmul_rate_b64": speed * flops / (rate * 1e9),
             }
+            if args.compile:
+                compiled = S2TNetPredictor(base.config, base.model, rotations).compile()
+                start = time.perf_counter()
+                throughput(compiled, data64)
+                latency(compiled, windows, count=5)
+                warm_up = time.perf_counter() - start
+                speed = throughput(compiled, data64)
+                results[f"rotations_{rotations}_compiled"] = {
+                    "warm_up_s": warm_up,
+                    "windows_per_s_b64": speed,
+                    "ms_per_window_b1": latency(compiled, windows),
+                    "flops_per_window": flops,
+                    "fraction_of_matmul_rate_b64": speed * flops / (rate * 1e9),
+                }
     results["train_step_s_b64"] = train_step(base, data64)
     rows = [
         ("parameters", f"{results['parameters']:,}", "222,210 trained"),
         ("1024^2 matmul GFLOP/s", f"{rate:.1f}", ""),
     ]
-    for rotations in (1, 4):
-        r = results[f"rotations_{rotations}"]
-        rows += [
-            (
-                f"windows/s, batch 64, {rotations} rot.",
-                f"{r['windows_per_s_b64']:.1f}",
-                f"{PUBLIC['windows_per_s_b64']} ({r['windows_per_s_b64'] / 5.0:.0f}x)",
-            ),
-            (
-                f"ms/window, batch 1, {rotations} rot.",
-                f"{r['ms_per_window_b1']:.1f}",
-                f"{PUBLIC['ms_per_window_b1']:.0f}",
-            ),
-            (f"MFLOP/window, {rotations} rot.", f"{r['flops_per_window'] / 1e6:.1f}", "1670"),
-            (
-                f"fraction of matmul rate, {rotations} rot.",
-                f"{r['fraction_of_matmul_rate_b64']:.3f}",
-                "",
-            ),
-        ]
+    for compiled in ("", "_compiled"):
+        for rotations in (1, 4):
+            r = results.get(f"rotations_{rotations}{compiled}")
+            if r is None:
+                continue
+            label = f"{rotations} rot." + (", compiled" if compiled else "")
+            if "warm_up_s" in r:
+                rows.append((f"warm-up s (compiling), {label}", f"{r['warm_up_s']:.0f}", ""))
+            rows += [
+                (
+                    f"windows/s, batch 64, {label}",
+                    f"{r['windows_per_s_b64']:.1f}",
+                    f"{PUBLIC['windows_per_s_b64']} ({r['windows_per_s_b64'] / 5.0:.0f}x)",
+                ),
+                (
+                    f"ms/window, batch 1, {label}",
+                    f"{r['ms_per_window_b1']:.1f}",
+                    f"{PUBLIC['ms_per_window_b1']:.0f}",
+                ),
+                (f"MFLOP/window, {label}", f"{r['flops_per_window'] / 1e6:.1f}", "1670"),
+                (
+                    f"fraction of matmul rate, {label}",
+                    f"{r['fraction_of_matmul_rate_b64']:.3f}",
+                    "",
+                ),
+            ]
     rows.append(
         (
             "train step s, batch 64",

@@ -19,10 +19,13 @@ import os
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from s2t_gym.atomic import write_text_atomic
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
+
+if TYPE_CHECKING:
+    from s2t_gym.predictors.base import Predictor
 
 EXIT_OK, EXIT_GATE_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -106,6 +109,24 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
         help="checkpoint file, or shipped weights: apolloscape, highway (default: those "
         "trained on --source's traffic)",
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="a learned predictor runs through torch.compile: faster per window once "
+        "compiled, after minutes of compiling at the start",
+    )
+
+
+def build_predictor(args: argparse.Namespace, traffic: str = "apolloscape") -> Predictor:
+    """The predictor of ``--predictor``/``--checkpoint``, compiled with ``--compile``."""
+    from s2t_gym.predictors import make_predictor
+
+    predictor = make_predictor(args.predictor, args.checkpoint, traffic=traffic)
+    if args.compile:
+        if not callable(getattr(predictor, "compile", None)):
+            raise ValueError(f"--compile: predictor {args.predictor!r} has no torch model")
+        predictor.compile()
+    return predictor
 
 
 def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
@@ -222,9 +243,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     from s2t_gym.evaluation import evaluate
-    from s2t_gym.predictors import make_predictor
 
-    predictor = make_predictor(args.predictor, args.checkpoint, traffic=args.source)
+    predictor = build_predictor(args, traffic=args.source)
     # Only the options given reach the source's config, so that a source without files or
     # strides (a simulator) gets no ApolloScape defaults and rejects ApolloScape options.
     given = {
@@ -296,10 +316,9 @@ def add_export_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     from s2t_gym.data import test_file
-    from s2t_gym.predictors import make_predictor
     from s2t_gym.submission import write_submission
 
-    predictor = make_predictor(args.predictor, args.checkpoint)
+    predictor = build_predictor(args)
     path = args.test_file if args.test_file is not None else test_file(args.data_dir)
     rows = write_submission(predictor, path, args.out)
     print(f"wrote {rows} rows to {args.out}")

@@ -248,3 +248,10 @@ def test_a_subcommand_whose_module_is_missing_is_one_line(
     # The other commands are unaffected.
     assert main(["export", "--predictor", "cvv", "--out", "unused.txt"]) == 2
     assert "unknown predictor 'cvv'" in capsys.readouterr().err
+
+
+def test_compile_asks_for_a_learned_predictor(
+    data_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([*evaluate_args(data_dir), "--compile"]) == 2
+    assert "--compile: predictor 'cv' has no torch model" in capsys.readouterr().err

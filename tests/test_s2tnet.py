@@ -263,6 +263,32 @@ def test_bad_checkpoints_are_clear_errors(tmp_path, monkeypatch):
         S2TNetPredictor.load()
 
 
+def test_compiled_predictions_equal_eager_ones(scenes):
+    """Compiled inference changes the speed, not the predictions nor the checkpoint.
+
+    A backend that runs the captured graphs as they are takes seconds, not inductor's
+    minutes; inductor's kernels are compared with eager in ``benchmarks/s2tnet_speed.py``.
+    """
+    graphs = []
+
+    def run_as_captured(graph, example_inputs):
+        graphs.append(graph)
+        return graph.forward
+
+    config = S2TNetConfig(
+        d_model=8, heads=2, ffn_dim=8, residual_to_cv=False,
+        spatio_temporal_layers=1, temporal_encoder_layers=1, decoder_layers=1,
+    )  # fmt: skip
+    torch.manual_seed(4)
+    eager = S2TNetPredictor(config, test_rotations=2)
+    compiled = S2TNetPredictor(config, eager.model, test_rotations=2)
+    compiled.compile(backend=run_as_captured)
+    observation = scenes.observation()
+    np.testing.assert_allclose(compiled.predict(observation), eager.predict(observation), atol=1e-4)
+    assert graphs, "the compiled predictor did not run through torch.compile"
+    assert compiled.checkpoint()["model"].keys() == eager.model.state_dict().keys()
+
+
 def test_rotation_averaging_keeps_an_equivariant_model(scenes):
     """Constant velocity turns with the scene, so averaging over rotations changes nothing."""
     predictor = S2TNetPredictor(test_rotations=4)

@@ -21,7 +21,7 @@ import os
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 import torch
@@ -110,6 +110,21 @@ class LearnedPredictor(Predictor):
         self.test_rotations = rotations
         self.train_files = train_files
         """Names of the sequence files the weights were trained on; None where unknown."""
+        self._forward: Any = self.model
+
+    def compile(self, **options: Any) -> Self:
+        """Run inference through ``torch.compile``; returns the predictor itself.
+
+        Fused kernels cut the per-operation overhead that dominates small batches (S2TNet
+        at batch 1: about twice as fast, see ``benchmarks/RESULTS.md``). The price is
+        paid at the first predictions: compiling takes minutes on a 2-core CPU, and once
+        more for the first batch of another shape class; torch caches the kernels on disk,
+        so later processes start faster. Checkpoints and training are unaffected.
+        ``options`` go to ``torch.compile`` (default: inductor, ``dynamic=True``, as the
+        number of agents changes from scene to scene).
+        """
+        self._forward = torch.compile(self.model, **({"dynamic": True} | options))
+        return self
 
     @torch.inference_mode()
     def predict_tensors(
@@ -122,10 +137,10 @@ class LearnedPredictor(Predictor):
         """
         r, b = self.test_rotations, history.shape[0]
         if r == 1:
-            return self.model(history, history_mask, category)
+            return self._forward(history, history_mask, category)
         angle = (2 * math.pi / r) * torch.arange(r, device=history.device).repeat_interleave(b)
         turned = rotate_history(history.repeat(r, 1, 1, 1), angle)  # (R*B, N, T, F)
-        prediction = self.model(turned, history_mask.repeat(r, 1, 1), category.repeat(r, 1))
+        prediction = self._forward(turned, history_mask.repeat(r, 1, 1), category.repeat(r, 1))
         back = rotate_xy(prediction, -angle[:, None, None])  # (R*B, N, 6, 2)
         return back.unflatten(0, (r, b)).mean(dim=0)
 
