@@ -6,6 +6,7 @@ Importing the package registers the env ids (``s2t_gym/ApolloScape-v0``, ...) wi
 from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.envs import (
     ApolloScapeConfig,
+    EpisodeTooShort,
     PredictionConfig,
     PredictionEnv,
     SceneSource,
@@ -28,6 +29,7 @@ __all__ = [
     "ApolloScapeConfig",
     "ConstantVelocity",
     "DisplacementMetrics",
+    "EpisodeTooShort",
     "PredictionConfig",
     "PredictionEnv",
     "Predictor",

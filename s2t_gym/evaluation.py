@@ -16,8 +16,11 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from s2t_gym.data.highway import warn_if_not_trained_on
 from s2t_gym.envs.config import PredictionConfig, check_int
+from s2t_gym.envs.highway import HighwaySource
 from s2t_gym.envs.prediction import PredictionEnv
+from s2t_gym.envs.source import EpisodeTooShort
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors.base import Predictor, make_predictor
 
@@ -84,9 +87,10 @@ def evaluate(
     base = env.unwrapped
     if not isinstance(base, PredictionEnv):
         raise TypeError(f"evaluate: expected a PredictionEnv, got {type(base).__name__}")
+    if isinstance(base.source, HighwaySource):
+        warn_if_not_trained_on(predictor, base.source.config.scenario)
     try:
-        plan = _episode_plan(base, episodes, seed)
-        total = _planned_windows(base, plan, max_windows)
+        plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)
         metrics = DisplacementMetrics()
         bar = tqdm(
             total=total,
@@ -147,17 +151,36 @@ def _episode_plan(
     return [{"options": {"episode": name}} for name in episodes]
 
 
-def _planned_windows(
+def _playable(
     base: PredictionEnv, plan: list[dict[str, Any]], max_windows: int | None
-) -> int | None:
-    """Windows the run will score, when the source names its episodes (loads them once)."""
+) -> tuple[list[dict[str, Any]], int | None]:
+    """The plan without named episodes too short for a window, and the windows it will
+    score where the source names its episodes (each is loaded once here)."""
     if any("seed" in kwargs for kwargs in plan):
-        return max_windows
+        return plan, max_windows
     rng = np.random.default_rng(0)  # unused by named episodes
-    total = sum(
-        base.source.sample_episode(rng, kwargs["options"]["episode"]).batch_size for kwargs in plan
-    )
-    return total if max_windows is None else min(total, max_windows)
+    playable, total, short = [], 0, []
+    for kwargs in plan:
+        name = kwargs["options"]["episode"]
+        try:
+            total += base.source.sample_episode(rng, name).batch_size
+        except EpisodeTooShort as error:
+            short.append((name, error))
+            continue
+        playable.append(kwargs)
+    if not playable:
+        raise EpisodeTooShort(
+            f"evaluate: each of the {len(plan)} episodes is shorter than one window, e.g. "
+            f"{short[0][1]}"
+        )
+    if short:
+        logger.warning(
+            "skipped %d of %d episodes, each shorter than one window: %s",
+            len(short),
+            len(plan),
+            ", ".join(name for name, _ in short),
+        )
+    return playable, total if max_windows is None else min(total, max_windows)
 
 
 def _play_steps(

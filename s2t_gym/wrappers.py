@@ -23,6 +23,7 @@ from s2t_gym.data.highway import (
     VehicleTracker,
     restore_simulator_defaults,
     vehicle_state,
+    warn_if_not_trained_on,
 )
 from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
 from s2t_gym.metrics import DisplacementMetrics
@@ -146,6 +147,8 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
             raise TypeError(
                 f"predictor: expected a registered name or a Predictor, got {predictor!r}"
             )
+        if env.unwrapped.spec is not None:
+            warn_if_not_trained_on(predictor, env.unwrapped.spec.id)
         self.predictor = predictor
         self.num_vehicles = int(num_vehicles)
         self.max_distance = float(max_distance)

@@ -117,3 +117,26 @@ def test_a_run_missing_a_category_warns_that_wsade_is_nan(data_dir, caplog):
         metrics = evaluate("cv", data_dir=data_dir, files=FILES[1:2], max_windows=1, progress=False)
     assert np.isnan(metrics.result()["WSADE"]) and metrics.ade_count["b"] == 0
     assert "no scored pairs of categories b in 1 windows" in caplog.text
+
+
+def test_episodes_shorter_than_a_window_are_skipped_with_a_warning(data_dir, tmp_path, caplog):
+    """A recorded drive that ended early has no window: skipped and named, not fatal."""
+    (real,) = select_files(data_dir, FILES[:1])
+    lines = real.read_text().splitlines()
+    first_frames = sorted({int(line.split()[0]) for line in lines})[:6]
+    short = tmp_path / "short_drive.txt"
+    short.write_text("\n".join(x for x in lines if int(x.split()[0]) in first_frames) + "\n")
+    with caplog.at_level("WARNING", logger="s2t_gym.evaluation"):
+        metrics = evaluate("cv", data_dir=data_dir, files=[str(short), str(real)], progress=False)
+    assert "skipped 1 of 2 episodes, each shorter than one window: short_drive.txt" in caplog.text
+    alone = evaluate("cv", data_dir=data_dir, files=[str(real)], progress=False)
+    assert metrics.result() == alone.result()
+    with pytest.raises(s2t_gym.EpisodeTooShort, match="short_drive.txt: spans 6 frames"):
+        evaluate("cv", data_dir=data_dir, files=[str(short)], progress=False)
+
+
+def test_weights_recorded_on_another_scenario_are_flagged():
+    s2tnet = s2t_gym.make_predictor("s2tnet", traffic="highway")
+    with pytest.warns(UserWarning, match="trained on highway-fast-v0 traffic, not merge-v0"):
+        evaluate(s2tnet, source="highway", scenario="merge-v0", episodes=1, max_windows=1,
+                 max_frames=12, progress=False)  # fmt: skip

@@ -265,3 +265,18 @@ def test_readme_driving_example_runs(capsys) -> None:
     assert namespace["model"].num_timesteps >= 64
     assert namespace["env"].action_space.contains(int(namespace["action"]))
     assert set(namespace["observation"]) == {"observation", "predicted_future", "predicted_mask"}
+
+
+def test_weights_of_another_scenario_are_flagged() -> None:
+    """The shipped highway weights come from highway-fast recordings; elsewhere, a warning."""
+    s2tnet = make_predictor("s2tnet", traffic="highway")
+    with pytest.warns(UserWarning, match="trained on highway-fast-v0 traffic, not roundabout"):
+        PredictiveFeatureWrapper(make_highway_env("roundabout-v0"), s2tnet)
+    highway_fast, roundabout = (
+        make_highway_env("highway-fast-v0"),
+        make_highway_env("roundabout-v0"),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        PredictiveFeatureWrapper(highway_fast, s2tnet)
+        PredictiveFeatureWrapper(roundabout, "cv")

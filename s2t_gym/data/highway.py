@@ -32,6 +32,7 @@ from __future__ import annotations
 import difflib
 import math
 import os
+import warnings
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -286,6 +287,25 @@ class TrafficRecorder:
 def episode_name(scenario: str, seed: int) -> str:
     """Name (and file stem) of the recording of ``scenario`` under ``seed``."""
     return f"{scenario}_seed{seed}"
+
+
+def warn_if_not_trained_on(predictor: object, scenario: str) -> None:
+    """Warn where a predictor's training files are recordings of other scenarios only.
+
+    Weights learned on one scenario's traffic can predict another's worse than constant
+    velocity (S2TNet's highway-fast weights on roundabout-v0 and intersection-v0, see
+    ``benchmarks/RESULTS.md``). Predictors without recorded training files pass silently.
+    """
+    files = getattr(predictor, "train_files", None) or ()
+    scenarios = sorted({name.partition("_seed")[0] for name in files if "_seed" in name})
+    if scenarios and scenario not in scenarios:
+        warnings.warn(
+            f"the {getattr(predictor, 'name', 'predictor')} weights were trained on "
+            f"{', '.join(scenarios)} traffic, not {scenario}'s, where they may predict worse "
+            f"than constant velocity; `s2t-gym record --scenario {scenario}` and "
+            "`s2t-gym train` make weights for it",
+            stacklevel=3,
+        )
 
 
 def record_episode(

@@ -10,12 +10,13 @@ from s2t_gym.envs.registration import (
     registered_sources,
     source_config_class,
 )
-from s2t_gym.envs.source import SceneSource
+from s2t_gym.envs.source import EpisodeTooShort, SceneSource
 
 __all__ = [
     "ENV_IDS",
     "ApolloScapeConfig",
     "ApolloScapeSource",
+    "EpisodeTooShort",
     "PredictionConfig",
     "PredictionEnv",
     "SceneSource",

@@ -20,6 +20,7 @@ from s2t_gym.data.apolloscape import (
 from s2t_gym.data.scenes import CATEGORIES, WINDOW_STEPS, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.envs.config import PredictionConfig, check_int
+from s2t_gym.envs.source import EpisodeTooShort
 
 SPLITS = ("train", "validation", "test")
 
@@ -129,7 +130,7 @@ class ApolloScapeSource:
         windows = make_windows(sequence, self.config.stride)
         if windows.batch_size == 0:
             frames = int(sequence.frame_id.max() - sequence.frame_id.min() + 1)
-            raise ValueError(
+            raise EpisodeTooShort(
                 f"{path}: spans {frames} frames, fewer than the {WINDOW_STEPS} of one window; "
                 "it has no episode to play"
             )

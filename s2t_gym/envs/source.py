@@ -42,6 +42,15 @@ class SceneSource(Protocol):
 
         Returns:
             A ``SceneBatch`` of at least one window; the env pads its agent axis. Raise
-            ``ValueError`` for an unknown ``episode``, naming the valid ones.
+            ``ValueError`` for an unknown ``episode``, naming the valid ones, and
+            ``EpisodeTooShort`` for a named one without a window.
         """
         ...
+
+
+class EpisodeTooShort(ValueError):
+    """A named episode spans fewer frames than one window, so it has nothing to play.
+
+    ``evaluate`` skips such episodes (a recorded drive that crashed early, say) and names
+    them in a warning; an env asked to reset onto one raises it.
+    """
