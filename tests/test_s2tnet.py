@@ -351,3 +351,14 @@ def test_default_weights_follow_the_traffic():
 def test_highway_weights_beat_constant_velocity_on_simulated_traffic(highway_scores):
     """The highway-env weights (the default there) beat CV on a fresh highway-fast episode."""
     assert highway_scores("s2tnet")["ADEv"] < highway_scores("cv")["ADEv"]
+
+
+def test_mixed_highway_weights_beat_constant_velocity_on_a_roundabout():
+    """``highway-mix`` learned roundabout traffic too: it beats CV on fresh roundabout
+    episodes (seeds it never saw), where the highway-fast weights are warned about."""
+    from s2t_gym.evaluation import evaluate
+
+    run = {"source": "highway", "scenario": "roundabout-v0", "episodes": 3, "seed": 4321}
+    cv = evaluate("cv", progress=False, **run).result()["ADEv"]
+    mixed = evaluate(make_predictor("s2tnet", "highway-mix"), progress=False, **run).result()
+    assert mixed["ADEv"] < cv

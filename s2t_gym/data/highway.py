@@ -302,8 +302,9 @@ def warn_if_not_trained_on(predictor: object, scenario: str) -> None:
         warnings.warn(
             f"the {getattr(predictor, 'name', 'predictor')} weights were trained on "
             f"{', '.join(scenarios)} traffic, not {scenario}'s, where they may predict worse "
-            f"than constant velocity; `s2t-gym record --scenario {scenario}` and "
-            "`s2t-gym train` make weights for it",
+            f"than constant velocity; pass weights trained on it (S2TNet ships `highway-mix`, "
+            f"see the README) or make them with `s2t-gym record --scenario {scenario}` and "
+            "`s2t-gym train`",
             stacklevel=3,
         )
 
