@@ -24,6 +24,7 @@ from machine import machine
 
 from s2t_gym.cli import write_json_atomic
 from s2t_gym.data.highway import record_episodes, write_sequence
+from s2t_gym.envs import PredictionEnv
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import make_predictor
 
@@ -57,11 +58,14 @@ def main() -> None:
             recordings.mkdir()
             for sequence in record_episodes(scenario, args.episodes, args.seed):
                 write_sequence(sequence, recordings / f"{sequence.name}.txt")
+            # One env for every predictor: its source reads each recording once.
+            env = PredictionEnv("apolloscape", data_dir=folder)
             scores[scenario] = {}
             for spec, predictor in predictors.items():
-                result = evaluate(predictor, data_dir=folder, batched=True, progress=False).result()
+                result = evaluate(predictor, env, batched=True, progress=False).result()
                 scores[scenario][spec] = {key: result[key] for key in ("ADEv", "FDEv")}
                 windows[scenario] = result["windows"]
+            env.close()
         print(f"{scenario}: {windows[scenario]} windows", flush=True)
     print(f"\n| predictor | {' | '.join(f'{s} ADEv / FDEv' for s in args.scenarios)} |")
     print(f"| --- |{' --- |' * len(args.scenarios)}")

@@ -13,7 +13,8 @@ Figures, each for 1 and for 4 test-time rotations (the shipped default):
 * one training step at batch 64 (forward with the detached rollout, backward, Adam).
 
 ``--compile`` adds the same throughput and latency through ``S2TNetPredictor.compile()``
-(``torch.compile``), after a warm-up pass whose wall time (compiling included) is reported.
+(``torch.compile``), after a warm-up pass whose wall time (compiling included) is reported,
+and the largest difference between compiled and eager predictions over every window.
 """
 
 from __future__ import annotations
@@ -157,8 +158,17 @@ def main() -> None:
                 latency(compiled, windows, count=5)
                 warm_up = time.perf_counter() - start
                 speed = throughput(compiled, data64)
+                inputs = [(b["history"], b["history_mask"], b["category"]) for b in data64]
+                difference = max(
+                    (compiled.predict_tensors(*x) - predictor.predict_tensors(*x))
+                    .abs()
+                    .max()
+                    .item()
+                    for x in inputs
+                )
                 results[f"rotations_{rotations}_compiled"] = {
                     "warm_up_s": warm_up,
+                    "max_abs_difference_to_eager_m": difference,
                     "windows_per_s_b64": speed,
                     "ms_per_window_b1": latency(compiled, windows),
                     "flops_per_window": flops,
@@ -177,6 +187,8 @@ def main() -> None:
             label = f"{rotations} rot." + (", compiled" if compiled else "")
             if "warm_up_s" in r:
                 rows.append((f"warm-up s (compiling), {label}", f"{r['warm_up_s']:.0f}", ""))
+                difference = f"{r['max_abs_difference_to_eager_m']:.1e}"
+                rows.append((f"max abs difference to eager (m), {label}", difference, ""))
             rows += [
                 (
                     f"windows/s, batch 64, {label}",

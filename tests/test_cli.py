@@ -255,3 +255,20 @@ def test_compile_asks_for_a_learned_predictor(
 ) -> None:
     assert main([*evaluate_args(data_dir), "--compile"]) == 2
     assert "--compile: predictor 'cv' has no torch model" in capsys.readouterr().err
+
+
+def test_compile_runs_a_learned_predictor_through_torch_compile(
+    data_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--compile`` reaches ``torch.compile``; the stand-in returns the model (no minutes of
+    inductor), so the scores are the eager ones."""
+    import torch
+
+    compiled = []
+    monkeypatch.setattr(
+        torch, "compile", lambda model, **options: compiled.append(options) or model
+    )
+    args = ["evaluate", "--predictor", "s2tnet", "--data-dir", str(data_dir), "--files", SLICE,
+            "--max-windows", "2", "--quiet"]  # fmt: skip
+    assert main([*args, "--compile"]) == 0
+    assert compiled == [{"dynamic": True}]

@@ -116,7 +116,7 @@ class LearnedPredictor(Predictor):
         """Run inference through ``torch.compile``; returns the predictor itself.
 
         Fused kernels cut the per-operation overhead that dominates small batches (S2TNet
-        at batch 1: about twice as fast, see ``benchmarks/RESULTS.md``). The price is
+        at batch 1: two to three times as fast, see ``benchmarks/RESULTS.md``). The price is
         paid at the first predictions: compiling takes minutes on a 2-core CPU, and once
         more for the first batch of another shape class; torch caches the kernels on disk,
         so later processes start faster. Checkpoints and training are unaffected.
