@@ -12,6 +12,11 @@ Shipped weights are usually trained on all 53 files, held-out ones included. Che
 name the files they were trained on: a learned predictor whose weights saw a held-out file,
 or whose checkpoint does not say (older ones), gets a warning and its row is marked, since
 only weights of a held-out run (``--checkpoint NAME=PATH``) give a fair row here.
+
+A second table splits each row by how many of the 6 history frames an agent was seen in
+(1, 2-5, all 6): each group's ADE per category and its share of WSADE / WSFDE (the shares
+add up to the row). Agents seen once have no velocity to extrapolate; they weigh far more in
+WSADE than their number of pairs suggests.
 """
 
 from __future__ import annotations
@@ -21,15 +26,71 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from machine import machine
 
 from s2t_gym.cli import format_counts, format_table, write_json_atomic
+from s2t_gym.data.apolloscape import load_windows, select_files
+from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.evaluation import evaluate
-from s2t_gym.predictors import make_predictor
+from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.predictors import Predictor, make_predictor
 from s2t_gym.predictors.learned import LearnedPredictor
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "accuracy.json"
+FRAME_GROUPS = {"1": (1, 1), "2-5": (2, 5), "6": (6, 6)}
+"""Groups of agents by the number of history frames they were seen in: (fewest, most)."""
+
+
+def by_frames_seen(
+    predictor: Predictor, windows: SceneBatch, batch_size: int = 256
+) -> dict[str, DisplacementMetrics]:
+    """The metric of ``predictor`` on ``windows``, one accumulator per ``FRAME_GROUPS`` group."""
+    groups = {name: DisplacementMetrics() for name in FRAME_GROUPS}
+    for start in range(0, windows.batch_size, batch_size):
+        chunk = windows[np.arange(start, min(start + batch_size, windows.batch_size))]
+        prediction = predictor.predict(chunk.observation())
+        frames = chunk.history_mask.sum(axis=2)  # (B, N)
+        for name, (fewest, most) in FRAME_GROUPS.items():
+            in_group = chunk.considered & (frames >= fewest) & (frames <= most)
+            groups[name].update(
+                prediction, chunk.future, chunk.future_mask, chunk.future_category, in_group
+            )
+    return groups
+
+
+def group_rows(groups: dict[str, DisplacementMetrics]) -> dict[str, dict[str, float]]:
+    """Per group: ADE/FDE per category, scored pairs and the share of the whole's WSADE/FDE."""
+    whole = DisplacementMetrics()
+    for metrics in groups.values():
+        whole.merge(metrics)
+    rows = {}
+    for name, metrics in groups.items():
+        result = metrics.result()
+        share = metrics.share_of(whole)
+        rows[name] = {
+            **{k: v for k, v in result.items() if k[:3] in ("ADE", "FDE", "cou")},
+            "share_WSADE": share["WSADE"],
+            "share_WSFDE": share["WSFDE"],
+        }
+    return rows
+
+
+def format_group_table(rows: dict[str, dict[str, dict[str, float]]]) -> str:
+    """One line per predictor and group of frames seen."""
+    columns = ("ADEv", "ADEp", "ADEb", "share_WSADE", "share_WSFDE")
+    width = max(len("predictor"), *(len(name) for name in rows))
+    lines = [
+        f"{'predictor':<{width}} {'seen':>5} {'pairs':>6} "
+        + " ".join(f"{c.replace('share_', 'of '):>8}" for c in columns)
+    ]
+    for name, groups in rows.items():
+        for group, row in groups.items():
+            pairs = sum(row[f"count_ADE{c}"] for c in "vpb")
+            values = " ".join(f"{row[c]:>8.4f}" for c in columns)
+            lines.append(f"{name:<{width}} {group:>5} {pairs:>6d} {values}")
+    return "\n".join(lines)
 
 
 def _checkpoints(pairs: list[str]) -> dict[str, str]:
@@ -59,7 +120,8 @@ def main() -> int:
     args = parser.parse_args()
     checkpoints = _checkpoints(args.checkpoint)
 
-    rows, seconds, unavailable, seen_files = {}, {}, {}, {}
+    rows, seconds, unavailable, seen_files, frame_rows = {}, {}, {}, {}, {}
+    held_out = load_windows(select_files(args.data_dir, VALIDATION_FILES), args.stride)
     for name in args.predictors:
         try:
             predictor = make_predictor(name, checkpoints.get(name))
@@ -87,6 +149,13 @@ def main() -> int:
         )
         seconds[name] = time.perf_counter() - start
         rows[name] = metrics.result()
+        frame_rows[name] = group_rows(by_frames_seen(predictor, held_out))
+        shares = sum(row["share_WSADE"] for row in frame_rows[name].values())
+        if not np.isclose(shares, rows[name]["WSADE"], rtol=1e-5):
+            raise SystemExit(
+                f"accuracy.py: {name}: the groups' WSADE shares add up to {shares:.6f}, "
+                f"the env's run gave {rows[name]['WSADE']:.6f}; the two paths disagree"
+            )
 
     print(f"Held-out sequences: {len(VALIDATION_FILES)} files, stride {args.stride}; {machine()}")
     if rows:
@@ -96,6 +165,8 @@ def main() -> int:
         )
         for name, result in rows.items():
             print(f"{name}: {format_counts(result)}; {seconds[name]:.1f} s")
+        print("\nBy history frames seen (share: the group's part of WSADE / WSFDE):")
+        print(format_group_table(frame_rows))
     for name, reason in unavailable.items():
         print(f"{name}: not available ({reason})", file=sys.stderr)
     args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -112,6 +183,7 @@ def main() -> int:
                     "seconds": seconds[name],
                     "checkpoint": checkpoints.get(name),
                     "held_out_files_seen": seen_files.get(name, 0),
+                    "by_frames_seen": frame_rows[name],
                 }
                 for name, result in rows.items()
             },

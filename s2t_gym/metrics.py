@@ -140,6 +140,21 @@ class DisplacementMetrics:
         out["windows"] = self.windows
         return {key: out[key] for key in (*TABLE_COLUMNS, *sorted(set(out) - set(TABLE_COLUMNS)))}
 
+    def share_of(self, whole: DisplacementMetrics) -> dict[str, float]:
+        """This part's share of ``whole``'s WSADE and WSFDE, where this accumulator scored a
+        subset of ``whole``'s pairs (e.g. one group of agents): its error sums over
+        ``whole``'s counts, weighted. The shares of disjoint parts add up to ``whole``'s.
+        """
+        return {
+            f"WS{kind}": sum(
+                CATEGORY_WEIGHTS[c] * sums[c] / counts[c] for c in METRIC_CATEGORIES if counts[c]
+            )
+            for kind, sums, counts in (
+                ("ADE", self.ade_sum, whole.ade_count),
+                ("FDE", self.fde_sum, whole.fde_count),
+            )
+        }
+
     def weighted_error(self) -> float:
         """WSADE with its weights renormalised over the categories that have scored pairs.
 

@@ -254,3 +254,23 @@ def test_update_scenes_reads_a_scene_batch(data_dir):
     )
     assert by_scene.update_scenes(prediction, windows) == direct.result()
     assert by_scene.result() == direct.result()
+
+
+def test_shares_of_disjoint_parts_add_up_to_the_whole() -> None:
+    arrays = scene(4)
+    add_agent(arrays, 0, kind=1, errors=[5.0] * 6)
+    add_agent(arrays, 1, kind=1, errors=[1.0] * 6)
+    add_agent(arrays, 2, kind=3, errors=[2.0] * 6)
+    add_agent(arrays, 3, kind=4, errors=[4.0] * 6)
+    whole, first, rest = DisplacementMetrics(), DisplacementMetrics(), DisplacementMetrics()
+    whole.update(**arrays)
+    considered = arrays["considered"].copy()
+    first.update(**{**arrays, "considered": considered & (np.arange(4) == 0)})
+    rest.update(**{**arrays, "considered": considered & (np.arange(4) > 0)})
+    # The first vehicle's 30 m over the 12 vehicle pairs, weighted 0.20: 0.5 of WSADE 2.04.
+    assert first.share_of(whole)["WSADE"] == pytest.approx(0.20 * 30 / 12)
+    assert first.share_of(whole)["WSFDE"] == pytest.approx(0.20 * 5 / 2)
+    for kind in ("WSADE", "WSFDE"):
+        total = first.share_of(whole)[kind] + rest.share_of(whole)[kind]
+        assert total == pytest.approx(whole.result()[kind])
+        assert whole.share_of(whole)[kind] == pytest.approx(whole.result()[kind])
