@@ -35,7 +35,6 @@ _HELP = {
     "target": "loss on future positions or on per-step displacements",
     "category_weights": "weight each point by metric weight / frequency of its category",
     "rotate": "random rotation of every scene",
-    "mirror": "reflect a random half of the scenes across a line (mirrored traffic)",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",

@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from s2t_gym.data.scenes import HEADING, SceneBatch, Y
+from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.metrics import CATEGORY_WEIGHTS, DisplacementMetrics
 from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import (
@@ -61,8 +61,6 @@ class TrainConfig:
     """Loss on future "positions" or per-step "displacements"."""
     category_weights: bool = True
     rotate: bool = True
-    mirror: bool = False
-    """Reflect a random half of the scenes (y and heading negated): mirrored traffic."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"
@@ -195,29 +193,12 @@ def trajectory_loss(
     return (per_point * weight).sum() / (mask & considered[..., None]).sum().clamp(min=1)
 
 
-def augment(
-    batch: dict[str, torch.Tensor],
-    generator: torch.Generator,
-    rotate: bool = True,
-    mirror: bool = False,
-) -> dict[str, torch.Tensor]:
-    """Turn every scene by its own random angle about the scene centre (a true rotation);
-    with ``mirror``, first reflect a random half of them across the x axis (y and heading
-    negated), which with the rotation reflects them across a random line."""
+def augment(batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Turn every scene by its own random angle about the scene centre (a true rotation)."""
+    angle = torch.rand(batch["history"].shape[0], generator=generator) * (2 * math.pi)
     out = dict(batch)
-    if mirror:
-        flip = torch.rand(batch["history"].shape[0], generator=generator) < 0.5  # (B,)
-        sign = torch.where(flip, -1.0, 1.0)[:, None, None]  # (B, 1, 1)
-        history = batch["history"].clone()
-        history[..., Y] *= sign
-        history[..., HEADING] *= sign
-        future = batch["future"].clone()
-        future[..., 1] *= sign
-        out["history"], out["future"] = history, future
-    if rotate:
-        angle = torch.rand(batch["history"].shape[0], generator=generator) * (2 * math.pi)
-        out["history"] = rotate_history(out["history"], angle)
-        out["future"] = rotate_xy(out["future"], angle[:, None, None])
+    out["history"] = rotate_history(batch["history"], angle)
+    out["future"] = rotate_xy(batch["future"], angle[:, None, None])
     return out
 
 
@@ -375,8 +356,8 @@ def train(
         generator = _generator(config.seed, step, rank + 1)
         torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
         batch = data.batch(index)
-        if config.rotate or config.mirror:
-            batch = augment(batch, generator, config.rotate, config.mirror)
+        if config.rotate:
+            batch = augment(batch, generator)
         batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)

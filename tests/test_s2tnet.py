@@ -75,9 +75,8 @@ def test_untrained_model_is_constant_velocity(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
 
 
-@pytest.mark.parametrize("changes", [{}, {"scene_centre": True}], ids=["", "scene_centre"])
-def test_padded_slots_never_change_real_agents(scenes, changes):
-    model = random_model(**changes)
+def test_padded_slots_never_change_real_agents(scenes):
+    model = random_model()
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -93,9 +92,8 @@ def test_padded_slots_never_change_real_agents(scenes, changes):
     torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("changes", [{}, {"scene_centre": True}], ids=["", "scene_centre"])
-def test_unobserved_frames_are_ignored(scenes, changes):
-    model = random_model(**changes)
+def test_unobserved_frames_are_ignored(scenes):
+    model = random_model()
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -104,9 +102,8 @@ def test_unobserved_frames_are_ignored(scenes, changes):
     assert torch.equal(perturbed, reference)
 
 
-@pytest.mark.parametrize("changes", [{}, {"scene_centre": True}], ids=["", "scene_centre"])
-def test_permuting_agent_slots_permutes_outputs(scenes, changes):
-    model = random_model(**changes)
+def test_permuting_agent_slots_permutes_outputs(scenes):
+    model = random_model()
     history, mask, category = inputs(scenes)
     order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -228,8 +225,6 @@ def test_neighbour_radius_cuts_far_agents_off(scenes):
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="sublayer"):
         S2TNetConfig(sublayer="conv")
-    with pytest.raises(ValueError, match="scene_centre needs agent_frame"):
-        S2TNetConfig(scene_centre=True, agent_frame=False)
     with pytest.raises(ValueError, match="multiple of heads"):
         S2TNetConfig(d_model=30, heads=4)
     with pytest.raises(ValueError, match="history"):

@@ -88,44 +88,6 @@ def test_augmentation_is_a_true_rotation(windows):
     )
 
 
-def test_mirror_augmentation_is_a_reflection(windows):
-    batch = WindowSet(windows[np.arange(32)]).batch(np.arange(32))
-    mirrored = augment(batch, torch.Generator().manual_seed(0), rotate=False, mirror=True)
-    mask = batch["history_mask"]
-    flipped = [
-        not torch.equal(mirrored["history"][b][mask[b]], batch["history"][b][mask[b]])
-        for b in range(32)
-    ]
-    assert 4 < sum(flipped) < 28
-    for b in range(32):
-        sign = -1.0 if flipped[b] else 1.0
-        old, new = batch["history"][b][mask[b]], mirrored["history"][b][mask[b]]
-        torch.testing.assert_close(new[:, 0], old[:, 0])
-        torch.testing.assert_close(new[:, 1], sign * old[:, 1])
-        torch.testing.assert_close(new[:, HEADING], sign * old[:, HEADING])
-        torch.testing.assert_close(new[:, 2:4], old[:, 2:4])
-        future = batch["future_mask"][b]
-        torch.testing.assert_close(
-            mirrored["future"][b][future], batch["future"][b][future] * torch.tensor([1, sign])
-        )
-
-    # With the rotation, each scene goes through one orthogonal map, headings with it: the map
-    # fitted to its positions also carries every heading's direction.
-    both = augment(batch, torch.Generator().manual_seed(1), rotate=True, mirror=True)
-    determinants = []
-    for b in range(8):
-        old, new = batch["history"][b][mask[b]], both["history"][b][mask[b]]
-        transform = torch.linalg.lstsq(old[:, :2].double(), new[:, :2].double()).solution
-        torch.testing.assert_close(
-            transform @ transform.T, torch.eye(2).double(), atol=1e-3, rtol=0
-        )
-        facing = torch.stack([torch.cos(old[:, HEADING]), torch.sin(old[:, HEADING])], -1)
-        turned = torch.stack([torch.cos(new[:, HEADING]), torch.sin(new[:, HEADING])], -1)
-        torch.testing.assert_close(facing.double() @ transform, turned.double(), atol=1e-3, rtol=0)
-        determinants.append(round(float(torch.linalg.det(transform))))
-    assert set(determinants) == {-1, 1}
-
-
 def test_category_weights_follow_the_metric(windows):
     weights = category_weights(windows)
     scored = windows.future_mask & windows.considered[:, :, None]

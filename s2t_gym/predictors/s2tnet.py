@@ -81,18 +81,12 @@ class S2TNetConfig:
     """Decode in each agent's own frame (x along its motion): corrections become turning and
     speeding up, the same in every direction. The encoder also gets the agent's own history
     in that frame."""
-    scene_centre: bool = False
-    """With ``agent_frame``: the encoder also gets where the scene centre lies in each agent's
-    frame. Agents seen in one frame only have no velocity, but most of those that move head
-    inward (they have just come into view), so their side of the scene says where they go."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
     def __post_init__(self) -> None:
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} is not a multiple of heads {self.heads}")
-        if self.scene_centre and not self.agent_frame:
-            raise ValueError("S2TNetConfig.scene_centre needs agent_frame=True")
         choices = {
             "sublayer": ("sc", "fc"),
             "features": ("all", "coordinates"),
@@ -471,8 +465,7 @@ class S2TNet(nn.Module):
         c = config.d_model
         self.embedding = nn.Linear(config.num_features, c)
         self.decoder_embedding = nn.Linear(4, c)
-        own_features = 7 if config.scene_centre else 5
-        self.agent_embedding = nn.Linear(own_features, c) if config.agent_frame else None
+        self.agent_embedding = nn.Linear(5, c) if config.agent_frame else None
         self.register_buffer(
             "positional", sinusoid_encoding(HISTORY_STEPS + FUTURE_STEPS, c), persistent=False
         )
@@ -533,11 +526,9 @@ class S2TNet(nn.Module):
             own = own[:, 0]  # (M, T, 5): x, y, velocity, observed; made relative below
             last = own[:, -1:, :2]
             relative = (own[..., :2] - last) * own[..., 4:]
-            parts = [to_agent(relative, axis), to_agent(own[..., 2:4], axis), own[..., 4:]]
-            if self.config.scene_centre:
-                centre = to_agent(-last[:, 0], axis)[:, None]  # (M, 1, 2), scaled metres
-                parts.append(centre.expand_as(relative) * own[..., 4:])
-            local = torch.cat(parts, dim=-1)  # (M, T, 5 or 7)
+            local = torch.cat(
+                [to_agent(relative, axis), to_agent(own[..., 2:4], axis), own[..., 4:]], dim=-1
+            )
             memory = memory + self.agent_embedding(local)
         for layer in self.temporal_encoder:
             memory = layer(memory, key_mask)
