@@ -256,3 +256,10 @@ def test_highway_weights_are_the_default_on_highway_traffic_and_beat_cv(highway_
     assert all(torch.equal(highway.model.state_dict()[k], v) for k, v in shipped.items())
     assert highway_scores("grip")["ADEv"] < highway_scores("cv")["ADEv"]
     assert highway_scores("grip")["FDEv"] < highway_scores("cv")["FDEv"]
+
+
+def test_held_out_weights_never_saw_a_held_out_file() -> None:
+    """``grip_heldout.pt`` is the held-out run that benchmarks/accuracy.py scores."""
+    predictor = make_predictor("grip", "heldout")
+    assert predictor.config.start_at_cv
+    assert predictor.train_files and not set(predictor.train_files) & set(VALIDATION_FILES)

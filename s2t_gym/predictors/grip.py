@@ -19,10 +19,11 @@ not at all:
   noisy, displacement, with zero-initialised output layers: the untrained model is constant
   velocity.
 
-In 20-minute trainings on a 2-core CPU none of them beat the published recipe on the
-held-out files (benchmarks/RESULTS.md): the extra inputs were no better, and the local graph
-with the constant-velocity start stayed near constant velocity's score. The shipped weights
-use the published recipe.
+On the held-out files (benchmarks/RESULTS.md), the constant-velocity start alone lowers
+WSADE from 0.966 to 0.907 x constant velocity's, mostly on pedestrians, whose last
+displacement is the noisiest start; the extra inputs were no better than the published ones,
+and the local graph with the constant-velocity start stayed near constant velocity's score.
+The shipped weights use the published model with ``start_at_cv=True``.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
