@@ -20,9 +20,10 @@ not at all:
   velocity.
 
 On the held-out files (benchmarks/RESULTS.md), the constant-velocity start alone lowers
-WSADE from 0.966 to 0.907 x constant velocity's, mostly on pedestrians, whose last
-displacement is the noisiest start; the extra inputs were no better than the published ones,
-and the local graph with the constant-velocity start stayed near constant velocity's score.
+WSADE from 0.966 to 0.907 x constant velocity's, in every category; pedestrians, whose last
+displacement is the noisiest start, go from worse than constant velocity to better. The
+extra inputs were no better than the published ones, with either start, and the local graph
+with the constant-velocity start stayed near constant velocity's score.
 The shipped weights use the published model with ``start_at_cv=True``.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
