@@ -25,17 +25,16 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from machine import machine
 
 from s2t_gym.cli import format_counts, format_table, write_json_atomic
-from s2t_gym.data.apolloscape import load_windows, select_files
-from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.evaluation import evaluate
 from s2t_gym.metrics import DisplacementMetrics
-from s2t_gym.predictors import Predictor, make_predictor
+from s2t_gym.predictors import make_predictor
 from s2t_gym.predictors.learned import LearnedPredictor
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "accuracy.json"
@@ -43,38 +42,33 @@ FRAME_GROUPS = {"1": (1, 1), "2-5": (2, 5), "6": (6, 6)}
 """Groups of agents by the number of history frames they were seen in: (fewest, most)."""
 
 
-def by_frames_seen(
-    predictor: Predictor, windows: SceneBatch, batch_size: int = 256
-) -> dict[str, DisplacementMetrics]:
-    """The metric of ``predictor`` on ``windows``, one accumulator per ``FRAME_GROUPS`` group."""
-    groups = {name: DisplacementMetrics() for name in FRAME_GROUPS}
-    for start in range(0, windows.batch_size, batch_size):
-        chunk = windows[np.arange(start, min(start + batch_size, windows.batch_size))]
-        prediction = predictor.predict(chunk.observation())
-        frames = chunk.history_mask.sum(axis=2)  # (B, N)
+class FramesSeenMetrics(DisplacementMetrics):
+    """The official metric, and the same once more per ``FRAME_GROUPS`` group of agents."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.groups = {name: DisplacementMetrics() for name in FRAME_GROUPS}
+
+    def update_scenes(self, prediction: np.ndarray, scenes: Any) -> dict[str, float]:
+        frames = scenes.history_mask.sum(axis=2)  # (B, N)
         for name, (fewest, most) in FRAME_GROUPS.items():
-            in_group = chunk.considered & (frames >= fewest) & (frames <= most)
-            groups[name].update(
-                prediction, chunk.future, chunk.future_mask, chunk.future_category, in_group
+            in_group = scenes.considered & (frames >= fewest) & (frames <= most)
+            self.groups[name].update(
+                prediction, scenes.future, scenes.future_mask, scenes.future_category, in_group
             )
-    return groups
+        return super().update_scenes(prediction, scenes)
 
-
-def group_rows(groups: dict[str, DisplacementMetrics]) -> dict[str, dict[str, float]]:
-    """Per group: ADE/FDE per category, scored pairs and the share of the whole's WSADE/FDE."""
-    whole = DisplacementMetrics()
-    for metrics in groups.values():
-        whole.merge(metrics)
-    rows = {}
-    for name, metrics in groups.items():
-        result = metrics.result()
-        share = metrics.share_of(whole)
-        rows[name] = {
-            **{k: v for k, v in result.items() if k[:3] in ("ADE", "FDE", "cou")},
-            "share_WSADE": share["WSADE"],
-            "share_WSFDE": share["WSFDE"],
-        }
-    return rows
+    def group_rows(self) -> dict[str, dict[str, float]]:
+        """Per group: ADE/FDE per category, scored pairs, and its share of WSADE / WSFDE."""
+        rows = {}
+        for name, group in self.groups.items():
+            result, share = group.result(), group.share_of(self)
+            rows[name] = {
+                **{k: v for k, v in result.items() if k[:2] != "WS" and k != "windows"},
+                "share_WSADE": share["WSADE"],
+                "share_WSFDE": share["WSFDE"],
+            }
+        return rows
 
 
 def format_group_table(rows: dict[str, dict[str, dict[str, float]]]) -> str:
@@ -121,7 +115,6 @@ def main() -> int:
     checkpoints = _checkpoints(args.checkpoint)
 
     rows, seconds, unavailable, seen_files, frame_rows = {}, {}, {}, {}, {}
-    held_out = load_windows(select_files(args.data_dir, VALIDATION_FILES), args.stride)
     for name in args.predictors:
         try:
             predictor = make_predictor(name, checkpoints.get(name))
@@ -146,16 +139,11 @@ def main() -> int:
             stride=args.stride,
             batched=True,
             progress=False,
+            metrics=FramesSeenMetrics(),
         )
         seconds[name] = time.perf_counter() - start
         rows[name] = metrics.result()
-        frame_rows[name] = group_rows(by_frames_seen(predictor, held_out))
-        shares = sum(row["share_WSADE"] for row in frame_rows[name].values())
-        if not np.isclose(shares, rows[name]["WSADE"], rtol=1e-5):
-            raise SystemExit(
-                f"accuracy.py: {name}: the groups' WSADE shares add up to {shares:.6f}, "
-                f"the env's run gave {rows[name]['WSADE']:.6f}; the two paths disagree"
-            )
+        frame_rows[name] = metrics.group_rows()
 
     print(f"Held-out sequences: {len(VALIDATION_FILES)} files, stride {args.stride}; {machine()}")
     if rows:

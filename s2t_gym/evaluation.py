@@ -41,6 +41,7 @@ def evaluate(
     batch_size: int = 256,
     episodes: SequenceOf[str] | int | None = None,
     seed: int = 0,
+    metrics: DisplacementMetrics | None = None,
     **options: Any,
 ) -> DisplacementMetrics:
     """Score ``predictor`` on every window of an env's episodes with the official metric.
@@ -63,6 +64,9 @@ def evaluate(
         episodes: names of the source's episodes to play (default: all ``episodes()``, in
             order); for a simulator, the number of episodes, seeded ``seed``, ``seed + 1``...
         seed: first reset seed of a simulator's episodes.
+        metrics: the accumulator that scores the run (each window through its
+            ``update_scenes``), e.g. a subclass that also keeps scores per group of agents;
+            default: a new ``DisplacementMetrics``.
         **options: env options (``data_dir``, ``files``, ``stride``, ``split``, ...) on top of
             ``env_or_config``; not allowed together with an env.
 
@@ -74,6 +78,10 @@ def evaluate(
     if max_windows is not None:
         check_int("evaluate", "max_windows", max_windows, 1)
     check_int("evaluate", "batch_size", batch_size, 1)
+    if metrics is not None and not isinstance(metrics, DisplacementMetrics):
+        raise TypeError(
+            f"evaluate: metrics must be a DisplacementMetrics, got {type(metrics).__name__}"
+        )
     owned = not isinstance(env_or_config, gym.Env)
     if owned:
         env: gym.Env = PredictionEnv(source, config=env_or_config, **options)
@@ -91,7 +99,7 @@ def evaluate(
         warn_if_not_trained_on(predictor, base.source.config.scenario)
     try:
         plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)
-        metrics = DisplacementMetrics()
+        metrics = DisplacementMetrics() if metrics is None else metrics
         bar = tqdm(
             total=total,
             unit="window",

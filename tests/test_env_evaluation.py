@@ -67,6 +67,17 @@ def test_the_batched_path_gives_identical_numbers(data_dir):
     assert stepped.ade_sum == batched.ade_sum and stepped.fde_sum == batched.fde_sum
 
 
+def test_a_given_accumulator_scores_the_run_and_is_returned(data_dir):
+    first = evaluate("cv", data_dir=data_dir, files=FILES[:1], progress=False)
+    both = evaluate("cv", data_dir=data_dir, files=FILES[1:], progress=False, metrics=first)
+    assert both is first
+    expected = evaluate("cv", data_dir=data_dir, files=FILES, progress=False).result()
+    for key, value in expected.items():
+        assert both.result()[key] == pytest.approx(value, rel=1e-12), key
+    with pytest.raises(TypeError, match="metrics must be a DisplacementMetrics"):
+        evaluate("cv", data_dir=data_dir, files=FILES, progress=False, metrics={})
+
+
 @pytest.mark.parametrize("batched", [False, True])
 def test_max_windows_scores_the_first_windows_in_file_order(data_dir, batched):
     calls = []

@@ -10,6 +10,7 @@ import torch
 
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
+from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import learned, make_predictor, registered_predictors
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
 from s2t_gym.predictors.s2tnet import (
@@ -356,8 +357,6 @@ def test_highway_weights_beat_constant_velocity_on_simulated_traffic(highway_sco
 def test_mixed_highway_weights_beat_constant_velocity_on_a_roundabout():
     """``highway-mix`` learned roundabout traffic too: it beats CV on fresh roundabout
     episodes (seeds it never saw), where the highway-fast weights are warned about."""
-    from s2t_gym.evaluation import evaluate
-
     run = {"source": "highway", "scenario": "roundabout-v0", "episodes": 3, "seed": 4321}
     cv = evaluate("cv", progress=False, **run).result()["ADEv"]
     mixed = evaluate(make_predictor("s2tnet", "highway-mix"), progress=False, **run).result()
