@@ -1,10 +1,11 @@
 """S2TNet speed on this machine: inference throughput and latency, FLOPs, training step.
 
 Usage: python benchmarks/s2tnet_speed.py [--data-dir DIR] [--checkpoint PT] [--threads N]
-                                        [--compile] [--json OUT]
+                                        [--rotations K ...] [--compile] [--json OUT]
 
 Windows are the held-out files' (``VALIDATION_FILES``, stride 1), padded per batch.
-Figures, each for 1 and for 4 test-time rotations (the shipped default):
+Figures, each for every count of test-time rotations in ``--rotations`` (default: 1 and the
+checkpoint's own, the shipped default):
 
 * throughput at batch 64 (windows per second over every held-out window);
 * latency at batch 1 (median milliseconds per window over 100 windows);
@@ -118,6 +119,7 @@ def main() -> None:
     parser.add_argument("--max-windows", type=int, default=None, help="a quick check only")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    parser.add_argument("--rotations", type=int, nargs="+", default=None, metavar="K")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     scenes = load_windows(select_files(args.data_dir, VALIDATION_FILES))
@@ -128,6 +130,7 @@ def main() -> None:
         base = S2TNetPredictor.load(args.checkpoint)
     except FileNotFoundError:
         base = S2TNetPredictor()
+    counts = sorted(set(args.rotations or (1, base.test_rotations)))
     data64 = batches(windows, 64)
     rate = matmul_rate()
     results: dict[str, object] = {
@@ -141,7 +144,7 @@ def main() -> None:
         "matmul_gflops": rate,
     }
     with torch.inference_mode():
-        for rotations in (1, 4):
+        for rotations in counts:
             predictor = S2TNetPredictor(base.config, base.model, test_rotations=rotations)
             speed = throughput(predictor, data64)
             flops = flops_per_window(predictor, data64)
@@ -180,7 +183,7 @@ def main() -> None:
         ("1024^2 matmul GFLOP/s", f"{rate:.1f}", ""),
     ]
     for compiled in ("", "_compiled"):
-        for rotations in (1, 4):
+        for rotations in counts:
             r = results.get(f"rotations_{rotations}{compiled}")
             if r is None:
                 continue

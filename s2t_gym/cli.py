@@ -115,13 +115,28 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
         help="a learned predictor runs through torch.compile: faster per window once "
         "compiled, after minutes of compiling at the start",
     )
+    parser.add_argument(
+        "--test-rotations",
+        type=positive_int,
+        default=None,
+        metavar="K",
+        help="a learned predictor averages its forecasts over K evenly spaced turns of each "
+        "scene (default: the checkpoint's)",
+    )
 
 
 def build_predictor(args: argparse.Namespace, traffic: str = "apolloscape") -> Predictor:
-    """The predictor of ``--predictor``/``--checkpoint``, compiled with ``--compile``."""
+    """The predictor of ``--predictor``/``--checkpoint``, with ``--test-rotations`` and
+    ``--compile``."""
     from s2t_gym.predictors import make_predictor
 
     predictor = make_predictor(args.predictor, args.checkpoint, traffic=traffic)
+    if args.test_rotations is not None:
+        if not hasattr(predictor, "test_rotations"):
+            raise ValueError(
+                f"--test-rotations: predictor {args.predictor!r} has no learned model to turn"
+            )
+        predictor.test_rotations = args.test_rotations
     if args.compile:
         if not callable(getattr(predictor, "compile", None)):
             raise ValueError(f"--compile: predictor {args.predictor!r} has no torch model")

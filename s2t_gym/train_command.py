@@ -35,6 +35,8 @@ _HELP = {
     "target": "loss on future positions or on per-step displacements",
     "category_weights": "weight each point by metric weight / frequency of its category",
     "rotate": "random rotation of every scene",
+    "rotation_step": "degrees: rotate by random multiples of it only (90: keep a street grid's "
+    "directions); 0: any angle",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",

@@ -61,6 +61,9 @@ class TrainConfig:
     """Loss on future "positions" or per-step "displacements"."""
     category_weights: bool = True
     rotate: bool = True
+    rotation_step: float = 0.0
+    """Degrees; > 0: turn scenes by random multiples of it only (90 keeps a street grid's
+    four directions, a prior the uniform rotation of 0 wipes out)."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"
@@ -85,6 +88,10 @@ class TrainConfig:
         if self.schedule not in SCHEDULES:
             raise ValueError(
                 f"TrainConfig.schedule: expected one of {SCHEDULES}, got {self.schedule!r}"
+            )
+        if not 0.0 <= self.rotation_step <= 360.0:
+            raise ValueError(
+                f"TrainConfig.rotation_step: expected 0 to 360 degrees, got {self.rotation_step}"
             )
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
@@ -193,9 +200,20 @@ def trajectory_loss(
     return (per_point * weight).sum() / (mask & considered[..., None]).sum().clamp(min=1)
 
 
-def augment(batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """Turn every scene by its own random angle about the scene centre (a true rotation)."""
-    angle = torch.rand(batch["history"].shape[0], generator=generator) * (2 * math.pi)
+def augment(
+    batch: dict[str, torch.Tensor], generator: torch.Generator, step_degrees: float = 0.0
+) -> dict[str, torch.Tensor]:
+    """Turn every scene by its own random angle about the scene centre (a true rotation).
+
+    Any angle when ``step_degrees`` is 0, else a random multiple of ``step_degrees``.
+    """
+    scenes = batch["history"].shape[0]
+    if step_degrees > 0:
+        turns = max(round(360.0 / step_degrees), 1)
+        multiple = torch.randint(turns, (scenes,), generator=generator)
+        angle = multiple.to(torch.float32) * math.radians(step_degrees)
+    else:
+        angle = torch.rand(scenes, generator=generator) * (2 * math.pi)
     out = dict(batch)
     out["history"] = rotate_history(batch["history"], angle)
     out["future"] = rotate_xy(batch["future"], angle[:, None, None])
@@ -357,7 +375,7 @@ def train(
         torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
         batch = data.batch(index)
         if config.rotate:
-            batch = augment(batch, generator)
+            batch = augment(batch, generator, config.rotation_step)
         batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)

@@ -272,3 +272,29 @@ def test_compile_runs_a_learned_predictor_through_torch_compile(
             "--max-windows", "2", "--quiet"]  # fmt: skip
     assert main([*args, "--compile"]) == 0
     assert compiled == [{"dynamic": True}]
+
+
+def test_test_rotations_set_the_learned_predictors_averaging(
+    data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from s2t_gym.evaluation import evaluate
+    from s2t_gym.predictors import make_predictor
+
+    args = ["evaluate", "--predictor", "s2tnet", "--data-dir", str(data_dir), "--files", SLICE,
+            "--max-windows", "3", "--quiet"]  # fmt: skip
+    scores = {}
+    for rotations in (1, 3):
+        out = tmp_path / f"r{rotations}.json"
+        assert main([*args, "--test-rotations", str(rotations), "--json", str(out)]) == 0
+        scores[rotations] = json.loads(out.read_text())["WSADE"]
+    predictor = make_predictor("s2tnet")
+    predictor.test_rotations = 3
+    expected = evaluate(predictor, data_dir=data_dir, files=[SLICE], max_windows=3, progress=False)
+    assert scores[3] == pytest.approx(expected.result()["WSADE"], rel=1e-6)
+    assert scores[1] != scores[3]
+    assert main(evaluate_args(data_dir, "--test-rotations", "2")) == 2
+    assert "--test-rotations: predictor 'cv' has no learned model" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        main(evaluate_args(data_dir, "--test-rotations", "0"))
+    assert error.value.code == 2
+    assert "--test-rotations: expected a positive integer, got 0" in capsys.readouterr().err

@@ -329,6 +329,15 @@ def test_shipped_weights_by_name(tmp_path, monkeypatch):
         make_predictor("s2tnet", "heldout")
 
 
+def test_held_out_weights_never_saw_a_held_out_file() -> None:
+    """``s2tnet_heldout.pt`` is the held-out run that benchmarks/accuracy.py scores."""
+    from s2t_gym.data.splits import VALIDATION_FILES
+
+    predictor = make_predictor("s2tnet", "heldout")
+    assert len(predictor.train_files) == 45
+    assert not set(predictor.train_files) & set(VALIDATION_FILES)
+
+
 def _same_weights(predictor, dataset):
     saved = torch.load(S2TNetPredictor.shipped_weights(dataset), weights_only=True)["model"]
     return all(torch.equal(predictor.model.state_dict()[k], v) for k, v in saved.items())

@@ -88,6 +88,21 @@ def test_augmentation_is_a_true_rotation(windows):
     )
 
 
+def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
+    batch = WindowSet(windows[np.arange(32)]).batch(np.arange(32))
+    turned = augment(batch, torch.Generator().manual_seed(0), step_degrees=90.0)
+    mask = batch["history_mask"]
+    xy, new = batch["history"][..., :2][mask], turned["history"][..., :2][mask]
+    far = xy.norm(dim=-1) > 1.0
+    angle = torch.atan2(new[far, 1], new[far, 0]) - torch.atan2(xy[far, 1], xy[far, 0])
+    quarter_turns = torch.remainder(angle, 2 * math.pi) / (math.pi / 2)
+    torch.testing.assert_close(quarter_turns, quarter_turns.round(), atol=1e-3, rtol=0)
+    seen = {int(q) % 4 for q in quarter_turns.round()}
+    assert len(seen) > 1, "every scene turned by the same angle"
+    with pytest.raises(ValueError, match="rotation_step"):
+        TrainConfig(rotation_step=-90.0)
+
+
 def test_category_weights_follow_the_metric(windows):
     weights = category_weights(windows)
     scored = windows.future_mask & windows.considered[:, :, None]

@@ -24,7 +24,9 @@ WSADE from 0.966 to 0.907 x constant velocity's, in every category; pedestrians,
 displacement is the noisiest start, go from worse than constant velocity to better. The
 extra inputs were no better than the published ones, with either start, and the local graph
 with the constant-velocity start stayed near constant velocity's score.
-The shipped weights use the published model with ``start_at_cv=True``.
+The shipped weights use the published model with ``start_at_cv=True``, trained on scenes
+turned by right angles only (``--rotation-step 90``: the recordings' streets form a grid, and
+a half-turn keeps it), and average the scene and its half-turn.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
@@ -406,5 +408,6 @@ class GripPredictor(LearnedPredictor):
     model_class = Grip
     config_class = GripConfig
     # The model is only roughly rotation invariant; averaging 4 turns of the scene cut the
-    # held-out WSADE by about 0.01 (benchmarks/RESULTS.md) for 4x the (small) inference cost.
+    # held-out WSADE of uniformly rotated training by about 0.02 (benchmarks/RESULTS.md).
+    # Checkpoints say their own count: the shipped ApolloScape ones (right-angle trained) 2.
     default_test_rotations = 4

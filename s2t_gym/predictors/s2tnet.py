@@ -637,7 +637,12 @@ class S2TNet(nn.Module):
 
 
 class S2TNetPredictor(LearnedPredictor):
-    """S2TNet behind the predictor interface; averages 4 rotations of the scene by default."""
+    """S2TNet behind the predictor interface.
+
+    It averages ``test_rotations`` evenly turned copies of each scene: as many as its
+    checkpoint says (2 for the shipped ApolloScape weights, trained on scenes turned by right
+    angles only, so half-turns keep their street-grid prior), else 4.
+    """
 
     name: ClassVar[str] = "s2tnet"
     model_class: ClassVar[type[nn.Module]] = S2TNet
