@@ -119,7 +119,14 @@ def main() -> None:
     parser.add_argument("--max-windows", type=int, default=None, help="a quick check only")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
-    parser.add_argument("--rotations", type=int, nargs="+", default=None, metavar="K")
+    parser.add_argument(
+        "--rotations",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="K",
+        help="test-time rotation counts to time (default: 1 and the checkpoint's)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     scenes = load_windows(select_files(args.data_dir, VALIDATION_FILES))

@@ -103,6 +103,23 @@ def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
         TrainConfig(rotation_step=-90.0)
 
 
+def test_training_turns_scenes_by_the_configured_step(tmp_path, windows):
+    """A 360-degree step turns by nothing: the same weights as no rotation at all."""
+    few = windows[np.arange(0, 32, 2)]
+    recipe = {"steps": 2, "batch_size": 16, "warmup": 1, "lr_scale": 0.1, "val_every": 2}
+    weights = {}
+    for name, turning in {
+        "none": {"rotate": False},
+        "full_turns": {"rotation_step": 360.0},
+        "any_angle": {},
+    }.items():
+        config = TrainConfig(**recipe, **turning)
+        summary = train("s2tnet", few, None, tmp_path / f"{name}.pt", config, SMALL, progress=False)
+        weights[name] = summary["model"].state_dict()
+    assert _weights_equal(weights["full_turns"], weights["none"])
+    assert not _weights_equal(weights["any_angle"], weights["none"])
+
+
 def test_category_weights_follow_the_metric(windows):
     weights = category_weights(windows)
     scored = windows.future_mask & windows.considered[:, :, None]

@@ -24,9 +24,9 @@ WSADE from 0.966 to 0.907 x constant velocity's, in every category; pedestrians,
 displacement is the noisiest start, go from worse than constant velocity to better. The
 extra inputs were no better than the published ones, with either start, and the local graph
 with the constant-velocity start stayed near constant velocity's score.
-The shipped weights use the published model with ``start_at_cv=True``, trained on scenes
-turned by right angles only (``--rotation-step 90``: the recordings' streets form a grid, and
-a half-turn keeps it), and average the scene and its half-turn.
+The shipped ApolloScape weights use the published model with ``start_at_cv=True``, trained
+on scenes turned by right angles only (``--rotation-step 90``: the recordings' streets form a
+grid, and a half-turn keeps it), and average the scene and its half-turn.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
