@@ -1,18 +1,26 @@
 """The paper's Table 2 ablations of S2TNet, trained at a reduced budget, on held-out files.
 
-Usage: python benchmarks/ablation.py [--data-dir DIR] [--steps 400] [--rows 1 2 ...]
-                                     [--out-dir runs/ablation] [--json OUT]
+Usage: python benchmarks/ablation.py [--data-dir DIR] [--steps 1000] [--rows 1 2 ...]
+                                     [--seeds 2] [--jobs 2] [--out-dir runs/ablation]
+                                     [--json OUT]
 
-Every row trains the same recipe (``TrainConfig`` below, one process) on the files outside
+Every row trains the same recipe (``recipe`` below: the held-out recipe's peak rate of 1e-3
+and right-angle rotations, its schedule scaled to ``--steps``) on the files outside
 ``VALIDATION_FILES`` and reports the best validated WSADE / WSFDE on those 8 files, beside
-constant velocity. The budget is far below the shipped recipe's: read the rows against
-each other and against row (8), not against the paper's test-set numbers.
+constant velocity. The full model (row 8) is trained with ``--seeds`` seeds, whose spread is
+the noise against which the other rows read. Rows run ``--jobs`` at a time, one thread
+each; an interrupted run resumes every row from its checkpoint in ``--out-dir``. The budget
+is below the shipped recipe's: read the rows against each other and against row (8), not
+against the paper's test-set numbers.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
+import math
+import multiprocessing
 import os
 import sys
 from pathlib import Path
@@ -48,68 +56,106 @@ ROWS = {
 }
 
 
+FULL_MODEL = 8
+
+
+def recipe(steps: int, seed: int) -> TrainConfig:
+    """The held-out recipe's shape at ``steps`` steps: warm-up to 1e-3 over a quarter, 1/sqrt
+    decay, a linear decay to zero over the last third, EMA weights, right-angle rotations."""
+    warmup = max(steps // 4, 1)
+    d_model = S2TNetConfig().d_model
+    return TrainConfig(
+        steps=steps,
+        batch_size=32,
+        warmup=warmup,
+        # The Noam rate peaks at lr_scale / sqrt(d_model * warmup): 1e-3 here.
+        lr_scale=1e-3 * math.sqrt(d_model * warmup),
+        decay_steps=steps // 3,
+        ema_decay=0.995,
+        val_every=max(steps // 4, 1),
+        checkpoint_every=50,
+        rotation_step=90.0,
+        seed=seed,
+    )
+
+
+def train_row(task: tuple[int, int, int, str | None, Path]) -> dict[str, object]:
+    """Train one (row, seed) in this process (one thread); its best validation scores."""
+    row, seed, steps, data_dir, out_dir = task
+    torch.set_num_threads(1)
+    files = [f for f in train_files(data_dir) if f.name not in VALIDATION_FILES]
+    name, changes, paper = ROWS[row]
+    summary = train(
+        "s2tnet",
+        load_windows(files),
+        load_windows(select_files(data_dir, VALIDATION_FILES)),
+        out_dir / f"row{row}_seed{seed}.pt",
+        recipe(steps, seed),
+        S2TNetConfig(**changes),
+        resume=True,
+        progress=False,
+    )
+    best = summary["best"]
+    return {
+        "row": row,
+        "seed": seed,
+        "name": name,
+        "changes": changes,
+        "WSADE": best["WSADE"],
+        "WSFDE": best["WSFDE"],
+        "best_step": summary["best_step"],
+        "paper": paper,
+        "seconds": summary["train_seconds"],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
-    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--rows", type=int, nargs="+", default=sorted(ROWS), choices=sorted(ROWS))
+    parser.add_argument("--seeds", type=int, default=2, help="seeds of the full model (row 8)")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count(), help="rows trained at once")
     parser.add_argument("--out-dir", type=Path, default=Path("runs/ablation"))
-    parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    files = [f for f in train_files(args.data_dir) if f.name not in VALIDATION_FILES]
-    training = load_windows(files)
+    if args.steps < 1 or args.seeds < 1 or args.jobs < 1:
+        parser.error("--steps, --seeds and --jobs must be at least 1")
     held_out = load_windows(select_files(args.data_dir, VALIDATION_FILES))
     cv = DisplacementMetrics()
     cv.update_scenes(ConstantVelocity().predict(held_out.observation()), held_out)
-    recipe = TrainConfig(
-        steps=args.steps,
-        batch_size=32,
-        warmup=min(500, args.steps // 4),
-        lr_scale=0.038,
-        decay_steps=args.steps // 3,
-        ema_decay=0.99,
-        val_every=max(args.steps // 4, 1),
-        checkpoint_every=args.steps,
-    )
-    results = {
+    tasks = [
+        (row, seed, args.steps, args.data_dir, args.out_dir)
+        for row in args.rows
+        for seed in range(args.seeds if row == FULL_MODEL else 1)
+    ]
+    results: dict[str, object] = {
         "machine": machine(),
         "date": datetime.date.today().isoformat(),
-        "recipe": recipe.__dict__,
+        "recipe": dataclasses.asdict(recipe(args.steps, 0)),
         "cv": {k: cv.result()[k] for k in ("WSADE", "WSFDE")},
         "rows": {},
     }
-    print("| row | model | WSADE | WSFDE | paper (test set) |\n| --- | --- | --- | --- | --- |")
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    rows: dict[str, dict[str, object]] = {}
+    with multiprocessing.get_context("spawn").Pool(min(args.jobs, len(tasks))) as pool:
+        for done in pool.imap_unordered(train_row, tasks):
+            key = f"{done['row']}" + (f" seed {done['seed']}" if done["seed"] else "")
+            rows[key] = done
+            print(f"row {key} ({done['name']}): WSADE {done['WSADE']:.4f}", flush=True)
+            results["rows"] = dict(sorted(rows.items()))
+            write_json_atomic(args.json, results)
     cv_scores = results["cv"]
+    print("| row | model | WSADE | WSFDE | paper (test set) |\n| --- | --- | --- | --- | --- |")
     print(f"| - | constant velocity | {cv_scores['WSADE']:.4f} | {cv_scores['WSFDE']:.4f} | |")
-    for row in args.rows:
-        name, changes, paper = ROWS[row]
-        summary = train(
-            "s2tnet",
-            training,
-            held_out,
-            args.out_dir / f"row{row}.pt",
-            recipe,
-            S2TNetConfig(**changes),
-            progress=False,
-        )
-        best = summary["best"]
-        results["rows"][row] = {
-            "name": name,
-            "changes": changes,
-            "WSADE": best["WSADE"],
-            "WSFDE": best["WSFDE"],
-            "paper": paper,
-            "seconds": summary["seconds"],
-        }
+    for r in (rows[key] for key in sorted(rows)):
+        seed = f" (seed {r['seed']})" if r["seed"] else ""
+        paper = r["paper"]
         print(
-            f"| {row} | {name} | {best['WSADE']:.4f} | {best['WSFDE']:.4f} | "
-            f"{paper[0]:.4f} / {paper[1]:.4f} |",
-            flush=True,
+            f"| {r['row']} | {r['name']}{seed} | {r['WSADE']:.4f} | {r['WSFDE']:.4f} | "
+            f"{paper[0]:.4f} / {paper[1]:.4f} |"
         )
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(args.json, results)
     print(f"machine: {results['machine']}; {args.steps} steps of batch 32 per row")
 
 

@@ -93,6 +93,17 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.rotation_step: expected 0 to 360 degrees, got {self.rotation_step}"
             )
+        if self.rotation_step > 0:
+            turns = 360.0 / self.rotation_step
+            if abs(turns - round(turns)) > 1e-6:
+                raise ValueError(
+                    f"TrainConfig.rotation_step: {self.rotation_step} degrees does not divide "
+                    "360; use a divisor such as 90, 45 or 30"
+                )
+            if not self.rotate:
+                raise ValueError(
+                    "TrainConfig.rotation_step is set but rotate is False: drop one of the two"
+                )
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(
@@ -209,7 +220,7 @@ def augment(
     """
     scenes = batch["history"].shape[0]
     if step_degrees > 0:
-        turns = max(round(360.0 / step_degrees), 1)
+        turns = round(360.0 / step_degrees)
         multiple = torch.randint(turns, (scenes,), generator=generator)
         angle = multiple.to(torch.float32) * math.radians(step_degrees)
     else:
@@ -276,7 +287,8 @@ def train(
     The resumable training state goes to ``<out>.state.pt`` every ``checkpoint_every`` steps;
     ``resume=True`` continues from it (an error if its configs differ from these). Stops
     after ``config.steps`` steps or ``minutes`` of wall-clock time, whichever comes first.
-    Returns a summary: step reached, best validation scores, seconds spent, and this
+    Returns a summary: step reached, best validation scores, seconds spent by this call and
+    by all the calls of the run (``train_seconds``, resumed ones included), and this
     process's trained ``model`` (the nn.Module).
     """
     config = config or TrainConfig()
@@ -329,8 +341,10 @@ def train(
     writer = _writer(log_dir) if rank == 0 and log_dir is not None else None
     bar = _progress(step, config.steps, enabled=progress and rank == 0)
     started, epoch_cache = time.monotonic(), (-1, [])
+    earlier_seconds = summary.get("train_seconds", 0.0)  # of the runs this one resumes
 
     def save_state() -> None:
+        summary["train_seconds"] = earlier_seconds + time.monotonic() - started
         state = {
             "predictor": cls.name,
             "config": dataclasses.asdict(model_config),
@@ -441,7 +455,14 @@ def train(
             writer.close()
     if distributed:
         dist.barrier()
-    summary.update(step=step, loss=loss_value, seconds=time.monotonic() - started, model=model)
+    seconds = time.monotonic() - started
+    summary.update(
+        step=step,
+        loss=loss_value,
+        seconds=seconds,
+        train_seconds=earlier_seconds + seconds,
+        model=model,
+    )
     return summary
 
 

@@ -42,6 +42,7 @@ VARIANTS = {
     "published": GripConfig(),
     "all-features": GripConfig(published=False),
     "local-cv-start": GripConfig(published=False, local_graph=True, start_at_cv=True),
+    "agent-frame": GripConfig(start_at_cv=True, agent_frame=True),
 }
 
 
@@ -151,9 +152,10 @@ def test_neighbour_graph_on_a_hand_made_scene() -> None:
     assert wide[0, 1, 0, 2] > 0 and wide[0, 2].sum() == 0
 
 
-def test_untrained_cv_start_is_constant_velocity(scenes: SceneBatch) -> None:
-    """Decoding starts at the mean history velocity with zero output layers."""
-    grip = model(GripConfig(start_at_cv=True)).eval()
+@pytest.mark.parametrize("agent_frame", [False, True])
+def test_untrained_cv_start_is_constant_velocity(scenes: SceneBatch, agent_frame: bool) -> None:
+    """Decoding starts at the mean history velocity with zero output layers, in either frame."""
+    grip = model(GripConfig(start_at_cv=True, agent_frame=agent_frame)).eval()
     with torch.no_grad():
         future = grip(*tensors(scenes)).numpy()
     expected = ConstantVelocity().predict(scenes.observation())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -13,15 +14,15 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import learned, make_predictor, registered_predictors
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
+from s2t_gym.predictors.frames import agent_frame, to_agent
 from s2t_gym.predictors.s2tnet import (
+    MultiHeadAttention,
     S2TNet,
     S2TNetConfig,
     S2TNetPredictor,
     SeparableConvolution,
     TemporalConvolution,
-    agent_frame,
     constant_velocity,
-    to_agent,
 )
 
 torch.set_num_threads(1)
@@ -288,6 +289,23 @@ def test_compiled_predictions_equal_eager_ones(scenes):
     np.testing.assert_allclose(compiled.predict(observation), eager.predict(observation), atol=1e-4)
     assert graphs, "the compiled predictor did not run through torch.compile"
     assert compiled.checkpoint()["model"].keys() == eager.model.state_dict().keys()
+
+
+def test_written_out_attention_equals_the_fused_kernel():
+    """Under torch.compile attention is written out as products and a softmax: the same
+    result as the fused kernel, with boolean, additive and causal masks."""
+    torch.manual_seed(5)
+    config = S2TNetConfig(d_model=8, heads=2)
+    attention = MultiHeadAttention(config)
+    compiled = torch.compile(attention, backend=lambda graph, _: graph.forward, dynamic=True)
+    x = torch.randn(3, 5, 8)
+    allowed = torch.rand(3, 1, 5, 5) > 0.4
+    allowed |= torch.eye(5, dtype=torch.bool)
+    additive = torch.zeros(allowed.shape).masked_fill(~allowed, -math.inf)
+    for mask, causal in ((None, True), (allowed, False), (additive, False), (None, False)):
+        torch.testing.assert_close(
+            compiled(x, mask=mask, causal=causal), attention(x, mask=mask, causal=causal)
+        )
 
 
 def test_rotation_averaging_keeps_an_equivariant_model(scenes):

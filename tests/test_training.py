@@ -101,6 +101,10 @@ def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
     assert len(seen) > 1, "every scene turned by the same angle"
     with pytest.raises(ValueError, match="rotation_step"):
         TrainConfig(rotation_step=-90.0)
+    with pytest.raises(ValueError, match="does not divide 360"):
+        TrainConfig(rotation_step=100.0)
+    with pytest.raises(ValueError, match="rotate is False"):
+        TrainConfig(rotation_step=90.0, rotate=False)
 
 
 def test_training_turns_scenes_by_the_configured_step(tmp_path, windows):
@@ -203,8 +207,13 @@ def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path, windows):
     config = TrainConfig(steps=6, ema_decay=0.9, **FAST)
     train("s2tnet", windows, None, tmp_path / "a.pt", config, SMALL, progress=False)
     first = TrainConfig(steps=3, ema_decay=0.9, **FAST)
-    train("s2tnet", windows, None, tmp_path / "b.pt", first, SMALL, progress=False)
-    train("s2tnet", windows, None, tmp_path / "b.pt", config, SMALL, resume=True, progress=False)
+    earlier = train("s2tnet", windows, None, tmp_path / "b.pt", first, SMALL, progress=False)
+    later = train(
+        "s2tnet", windows, None, tmp_path / "b.pt", config, SMALL, resume=True, progress=False
+    )
+    # The run's time counts both calls (the first up to its last saved state).
+    before = later["train_seconds"] - later["seconds"]
+    assert 0.5 * earlier["train_seconds"] < before <= earlier["train_seconds"]
     a = torch.load(tmp_path / "a.pt.state.pt", weights_only=True)
     b = torch.load(tmp_path / "b.pt.state.pt", weights_only=True)
     assert a["step"] == b["step"] == 6

@@ -17,16 +17,23 @@ not at all:
   links every pair of agents, however far apart);
 * ``start_at_cv=True``: decoding starts from the mean history velocity rather than the last,
   noisy, displacement, with zero-initialised output layers: the untrained model is constant
-  velocity.
+  velocity;
+* ``agent_frame=True``: the decoders work in each agent's own frame (x along its constant
+  velocity, its heading when slow), and their encoder GRU also reads the agent's own history
+  displacements in that frame, so a learned change of velocity ("slow down", "keep turning")
+  is the same in every direction.
 
 On the held-out files (benchmarks/RESULTS.md), the constant-velocity start alone lowers
 WSADE from 0.966 to 0.907 x constant velocity's, in every category; pedestrians, whose last
 displacement is the noisiest start, go from worse than constant velocity to better. The
 extra inputs were no better than the published ones, with either start, and the local graph
-with the constant-velocity start stayed near constant velocity's score.
-The shipped ApolloScape weights use the published model with ``start_at_cv=True``, trained
-on scenes turned by right angles only (``--rotation-step 90``: the recordings' streets form a
-grid, and a half-turn keeps it), and average the scene and its half-turn.
+with the constant-velocity start stayed near constant velocity's score. Decoding in the
+agent frame on top of it lowers WSADE to 0.896 x (vehicles gain most) and makes the model
+learn faster and overfit sooner, so its recipe stops at 1800 steps.
+The shipped ApolloScape weights use the published model with ``start_at_cv=True`` and
+``agent_frame=True``, trained on scenes turned by right angles only (``--rotation-step 90``:
+the recordings' streets form a grid, and a half-turn keeps it), and average the scene and
+its half-turn.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
@@ -52,6 +59,7 @@ from s2t_gym.data.scenes import (
     NUM_FEATURES,
     WIDTH,
 )
+from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene
 from s2t_gym.predictors.learned import LearnedPredictor
 
 
@@ -65,6 +73,8 @@ class GripConfig:
     """Scale the fixed graph per hop instead of adding GRIP++'s dense trainable graph."""
     start_at_cv: bool = False
     """Decode from the mean history velocity with zero output layers (untrained = CV)."""
+    agent_frame: bool = False
+    """Decode in each agent's own frame, reading its own history displacements in it."""
     channels: int = 64
     num_blocks: int = 3
     temporal_kernel: int = 5
@@ -268,7 +278,8 @@ class Seq2SeqDecoder(nn.Module):
 
     def __init__(self, config: GripConfig) -> None:
         super().__init__()
-        self.encoder = nn.GRU(config.channels, config.hidden, config.gru_layers, batch_first=True)
+        inputs = config.channels + (2 if config.agent_frame else 0)
+        self.encoder = nn.GRU(inputs, config.hidden, config.gru_layers, batch_first=True)
         self.decoder = nn.GRU(2, config.hidden, config.gru_layers, batch_first=True)
         self.dropout = nn.Dropout(config.dropout)
         self.output = nn.Linear(config.hidden, 2)
@@ -390,10 +401,17 @@ class Grip(nn.Module):
         else:
             start = displacement_features(history, history_mask)[:, :, -1]  # (B, N, 2)
         # Decode only agents present at the last frame, the ones scored (as published).
-        encoded = x[present]  # (R, T, C)
+        encoded, start = x[present], start[present]  # (R, T, C), (R, 2)
+        if self.config.agent_frame:
+            axis = agent_frame(velocity[present], history[present][:, -1, HEADING])  # (R, 2)
+            own = to_agent(displacement_features(history, history_mask)[present], axis)
+            encoded = torch.cat([encoded, own], dim=-1)  # (R, T, C + 2)
+            start = to_agent(start, axis)
         steps = torch.stack(
-            [decoder(encoded, start[present], FUTURE_STEPS) for decoder in self.decoders]
+            [decoder(encoded, start, FUTURE_STEPS) for decoder in self.decoders]
         ).mean(dim=0)  # (R, S, 2)
+        if self.config.agent_frame:
+            steps = to_scene(steps, axis)
 
         last_xy = last_xy[:, :, None]  # (B, N, 1, 2)
         future = history.new_zeros(b, n, FUTURE_STEPS, 2)

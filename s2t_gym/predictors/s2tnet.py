@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, LENGTH, WIDTH
+from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene
 from s2t_gym.predictors.learned import LearnedPredictor
 
 NUM_CATEGORIES = 5
@@ -146,25 +147,6 @@ def history_features(
     return torch.cat(parts, dim=-1) * observed
 
 
-def agent_frame(cv: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
-    """(M, 2) unit x axis of each agent's frame: its CV direction, its heading when slow."""
-    speed = cv.norm(dim=-1, keepdim=True)  # (M, 1)
-    facing = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
-    return torch.where(speed > 0.2, cv / speed.clamp(min=1e-6), facing)
-
-
-def to_agent(v: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
-    """Scene-frame vectors (M, ..., 2) in the agent frames of x ``axis`` (M, 2)."""
-    ux, uy = (axis[:, 0], axis[:, 1]) if v.dim() == 2 else (axis[:, None, 0], axis[:, None, 1])
-    return torch.stack([v[..., 0] * ux + v[..., 1] * uy, v[..., 1] * ux - v[..., 0] * uy], -1)
-
-
-def to_scene(v: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
-    """Agent-frame vectors (M, ..., 2) back in the scene frame; inverse of ``to_agent``."""
-    ux, uy = (axis[:, 0], axis[:, 1]) if v.dim() == 2 else (axis[:, None, 0], axis[:, None, 1])
-    return torch.stack([v[..., 0] * ux - v[..., 1] * uy, v[..., 0] * uy + v[..., 1] * ux], -1)
-
-
 def constant_velocity(
     history: torch.Tensor, history_mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -228,7 +210,23 @@ class MultiHeadAttention(nn.Module):
         mask: torch.Tensor | None,
         causal: bool = False,
     ) -> torch.Tensor:
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+        if torch.compiler.is_compiling():
+            # The CPU attention kernel is opaque to the compiler; written out, the scaling,
+            # mask and softmax fuse into its own kernels (a few per cent more windows/s).
+            scores = q @ k.transpose(-1, -2) * q.shape[-1] ** -0.5  # (S, H, L, K)
+            if causal:
+                length = scores.shape[-1]
+                later = torch.ones(length, length, dtype=torch.bool, device=q.device).triu(1)
+                scores = scores.masked_fill(later, -math.inf)
+            if mask is not None:
+                scores = (
+                    scores.masked_fill(~mask, -math.inf)
+                    if mask.dtype == torch.bool
+                    else scores + mask
+                )
+            y = scores.softmax(dim=-1) @ v  # (S, H, L, C/H)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
         return self.out(y.transpose(1, 2).flatten(2))  # (S, H, L, C/H) -> (S, L, C)
 
     def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
