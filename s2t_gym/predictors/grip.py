@@ -7,7 +7,7 @@ Scene -> per-frame displacement features -> input normalisation -> 3 graph-convo
 a temporal convolution, residual) -> per agent, GRU encoder and autoregressive GRU decoders
 (the mean of three) -> 6 future displacements, summed onto the last observed position.
 
-``GripConfig()`` is the published recipe. Three switches change what it does poorly, or
+``GripConfig()`` is the published recipe. Four switches change what it does poorly, or
 not at all:
 
 * ``published=False``: all inputs, heading as (cos, sin) so that a rotated scene gives
