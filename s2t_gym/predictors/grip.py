@@ -397,15 +397,13 @@ class Grip(nn.Module):
             x = block(x, graph, mask)  # (B, N, T, C)
 
         last_xy, velocity = last_position_and_velocity(history, history_mask)  # (B, N, 2) x2
-        if self.config.start_at_cv:
-            start = velocity
-        else:
-            start = displacement_features(history, history_mask)[:, :, -1]  # (B, N, 2)
         # Decode only agents present at the last frame, the ones scored (as published).
-        encoded, start = x[present], start[present]  # (R, T, C), (R, 2)
+        displacement = displacement_features(history, history_mask)[present]  # (R, T, 2)
+        start = velocity[present] if self.config.start_at_cv else displacement[:, -1]  # (R, 2)
+        encoded = x[present]  # (R, T, C)
         if self.config.agent_frame:
             axis = agent_frame(velocity[present], history[present][:, -1, HEADING])  # (R, 2)
-            own = to_agent(displacement_features(history, history_mask)[present], axis)
+            own = to_agent(displacement, axis)  # (R, T, 2)
             encoded = torch.cat([encoded, own], dim=-1)  # (R, T, C + 2)
             start = to_agent(start, axis)
         steps = torch.stack(
