@@ -445,6 +445,7 @@ def train(
             bar.set_postfix(
                 loss=f"{loss_value:.3f}",
                 val_WSADE=f"{best.get(SELECTION_KEY, best['WSADE']):.3f}" if best else "-",
+                refresh=False,  # redraws follow the bar's mininterval, not every step
             )
     if rank == 0:
         if validation is None:

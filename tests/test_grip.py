@@ -43,6 +43,7 @@ VARIANTS = {
     "all-features": GripConfig(published=False),
     "local-cv-start": GripConfig(published=False, local_graph=True, start_at_cv=True),
     "agent-frame": GripConfig(start_at_cv=True, agent_frame=True),
+    "shipped": GripConfig(published=False, start_at_cv=True, agent_frame=True, hidden=120),
 }
 
 

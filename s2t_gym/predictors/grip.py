@@ -26,15 +26,16 @@ not at all:
 On the held-out files (benchmarks/RESULTS.md), the constant-velocity start alone lowers
 WSADE from 0.966 to 0.907 x constant velocity's, in every category; pedestrians, whose last
 displacement is the noisiest start, go from worse than constant velocity to better. The
-extra inputs were no better than the published ones, with either start, and the local graph
-with the constant-velocity start stayed near constant velocity's score. Decoding in the
-agent frame on top of it lowers WSADE to 0.896 x (vehicles gain most) and makes the model
-learn faster and overfit sooner, so its recipe stops at 1800 steps; a decoder GRU twice as
-wide (``hidden=120``) then reaches 0.885 x.
-The shipped ApolloScape weights use the published model with ``start_at_cv=True``,
-``agent_frame=True`` and ``hidden=120``, trained on scenes turned by right angles only
-(``--rotation-step 90``: the recordings' streets form a grid, and a half-turn keeps it), and
-average the scene and its half-turn.
+local graph with the constant-velocity start stayed near constant velocity's score.
+Decoding in the agent frame on top of it lowers WSADE to 0.896 x (vehicles gain most) and
+makes the model learn faster and overfit sooner, so its recipe stops at 1800 steps; a
+decoder GRU twice as wide (``hidden=120``) then reaches 0.885 x. The extra inputs, no better
+than the published ones in the scene frame, help there together with a loss weighted like
+the metric (``--category-weights``): 0.875 x.
+The shipped ApolloScape weights use ``published=False``, ``start_at_cv=True``,
+``agent_frame=True`` and ``hidden=120``, trained with that loss on scenes turned by right
+angles only (``--rotation-step 90``: the recordings' streets form a grid, and a half-turn
+keeps it), and average the scene and its half-turn.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
