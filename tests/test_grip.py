@@ -241,6 +241,7 @@ def test_shipped_weights_beat_constant_velocity(data_dir: Path) -> None:
     """
     if not GripPredictor.shipped_weights().is_file():
         pytest.fail(f"{GripPredictor.shipped_weights()}: the shipped weights are missing")
+    assert GripPredictor.load().config == VARIANTS["shipped"], "not the documented recipe"
     windows = load_windows(select_files(data_dir, VALIDATION_FILES[:2]), stride=2)
     scores = {}
     for name in ("cv", "grip"):

@@ -29,9 +29,9 @@ displacement is the noisiest start, go from worse than constant velocity to bett
 local graph with the constant-velocity start stayed near constant velocity's score.
 Decoding in the agent frame on top of it lowers WSADE to 0.896 x (vehicles gain most) and
 makes the model learn faster and overfit sooner, so its recipe stops at 1800 steps; a
-decoder GRU twice as wide (``hidden=120``) then reaches 0.885 x. The extra inputs, no better
-than the published ones in the scene frame, help there together with a loss weighted like
-the metric (``--category-weights``): 0.875 x.
+decoder GRU twice as wide (``hidden=120``) then reaches 0.885 x. The extra inputs, no
+better than the published ones in the scene frame, help in the agent frame together with a
+loss weighted like the metric (``--category-weights``): 0.875 x.
 The shipped ApolloScape weights use ``published=False``, ``start_at_cv=True``,
 ``agent_frame=True`` and ``hidden=120``, trained with that loss on scenes turned by right
 angles only (``--rotation-step 90``: the recordings' streets form a grid, and a half-turn
