@@ -42,7 +42,8 @@ _HELP = {
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",
     "lr": "learning rate of the constant schedule",
     "decay_steps": "linear decay of the rate to zero over the last N steps",
-    "ema_decay": "moving average of the weights that is validated and saved (0: off)",
+    "ema_decay": "moving average of the weights that is validated and saved (0: off; capped "
+    "at (1 + step) / (10 + step), so 0.998 applies from step 4490)",
     "grad_clip": "clip the gradient norm (0: off)",
     "val_every": "steps between validations",
     "val_rotations": "test-time rotations averaged in validation",

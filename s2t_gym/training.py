@@ -73,7 +73,8 @@ class TrainConfig:
     decay_steps: int = 0
     """Linear decay of the learning rate to zero over the last ``decay_steps`` steps."""
     ema_decay: float = 0.0
-    """Decay of the moving average of weights that is validated and saved; 0: none."""
+    """Decay of the moving average of weights that is validated and saved; 0: none. Step s
+    (from 0) uses min(ema_decay, (1 + s) / (10 + s)): 0.995 at step 1800, 0.998 from 4490."""
     grad_clip: float = 1.0
     val_every: int = 250
     val_rotations: int = 1

@@ -31,11 +31,12 @@ Decoding in the agent frame on top of it lowers WSADE to 0.896 x (vehicles gain 
 makes the model learn faster and overfit sooner, so its recipe stops at 1800 steps; a
 decoder GRU twice as wide (``hidden=120``) then reaches 0.885 x. The extra inputs, no
 better than the published ones in the scene frame, help in the agent frame together with a
-loss weighted like the metric (``--category-weights``): 0.875 x.
+loss weighted like the metric (``--category-weights``): 0.875 x; twice the published
+learning rate (``--lr 2e-3``), 0.868 x.
 The shipped ApolloScape weights use ``published=False``, ``start_at_cv=True``,
-``agent_frame=True`` and ``hidden=120``, trained with that loss on scenes turned by right
-angles only (``--rotation-step 90``: the recordings' streets form a grid, and a half-turn
-keeps it), and average the scene and its half-turn.
+``agent_frame=True`` and ``hidden=120``, trained with that loss and rate on scenes turned by
+right angles only (``--rotation-step 90``: the recordings' streets form a grid, and a
+half-turn keeps it), and average the scene and its half-turn.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
