@@ -286,7 +286,8 @@ def train(
     """Train ``predictor_name``; write the best (or last) model to ``out``.
 
     The resumable training state goes to ``<out>.state.pt`` every ``checkpoint_every`` steps;
-    ``resume=True`` continues from it (an error if its configs differ from these). Stops
+    ``resume=True`` continues from it (an error if its configs differ from these, except a
+    new ``steps`` or ``decay_steps`` that leaves the rates of the steps taken unchanged). Stops
     after ``config.steps`` steps or ``minutes`` of wall-clock time, whichever comes first.
     Returns a summary: step reached, best validation scores, seconds spent by this call and
     by all the calls of the run (``train_seconds``, resumed ones included), and this
@@ -311,12 +312,24 @@ def train(
     optimizer = torch.optim.Adam(model.parameters(), lr=0.0, betas=(0.9, 0.98), eps=1e-9)
     summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
     step = 0
+    d_model = int(getattr(model_config, "d_model", 32))
     if resume and state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=True)
         # Fields added to TrainConfig after a run started take their defaults there.
         saved = {**dataclasses.asdict(TrainConfig()), **state["train_config"]}
-        changed = _differences(saved, dataclasses.asdict(config), ("steps",))
+        # A run may be lengthened, or its final decay changed, where the steps already taken
+        # keep their rates: it then goes on as a run started with the new settings would.
+        changed = _differences(saved, dataclasses.asdict(config), ("steps", "decay_steps"))
         changed += _differences(state["config"], dataclasses.asdict(model_config), ())
+        before = TrainConfig(**{f.name: saved[f.name] for f in dataclasses.fields(TrainConfig)})
+        if any(
+            noam_rate(s, before, d_model) != noam_rate(s, config, d_model)
+            for s in range(state["step"])
+        ):
+            changed.append(
+                f"the rate of steps already taken (steps {before.steps} -> {config.steps}, "
+                f"decay_steps {before.decay_steps} -> {config.decay_steps})"
+            )
         if state["predictor"] != cls.name or changed:
             raise ValueError(f"{state_path}: cannot resume, the run's settings differ: {changed}")
         model.load_state_dict(state["model"])
@@ -335,7 +348,6 @@ def train(
     train_files = sorted({Path(str(source)).name for source in train_windows.source})
     validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
     weights = category_weights(data.windows).to(device) if config.category_weights else None
-    d_model = int(getattr(model_config, "d_model", 32))
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
         raise ValueError(f"{data.size} training windows are too few for {world} x batch size")

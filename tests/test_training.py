@@ -204,7 +204,8 @@ def test_training_lowers_the_loss_and_writes_loadable_checkpoints(tmp_path, wind
 
 
 def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path, windows):
-    config = TrainConfig(steps=6, ema_decay=0.9, **FAST)
+    # Lengthened, with a final decay that starts after the steps already taken.
+    config = TrainConfig(steps=6, decay_steps=2, ema_decay=0.9, **FAST)
     train("s2tnet", windows, None, tmp_path / "a.pt", config, SMALL, progress=False)
     first = TrainConfig(steps=3, ema_decay=0.9, **FAST)
     earlier = train("s2tnet", windows, None, tmp_path / "b.pt", first, SMALL, progress=False)
@@ -235,6 +236,12 @@ def test_resume_refuses_changed_settings(tmp_path, windows):
     with pytest.raises(ValueError, match="batch_size"):
         train(
             "s2tnet", windows, None, tmp_path / "m.pt", changed, SMALL, resume=True, progress=False
+        )
+    # A decay over the last 4 of 4 steps would have changed the 2 steps already taken.
+    decayed = TrainConfig(steps=4, decay_steps=4, **FAST)
+    with pytest.raises(ValueError, match="rate of steps already taken"):
+        train(
+            "s2tnet", windows, None, tmp_path / "m.pt", decayed, SMALL, resume=True, progress=False
         )
 
 
