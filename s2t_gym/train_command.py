@@ -17,7 +17,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from s2t_gym.cli import finite_float, positive_int
+from s2t_gym.cli import finite_float, nonnegative_int, positive_int
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors.base import predictor_class
@@ -43,7 +43,9 @@ _HELP = {
     "lr": "learning rate of the constant schedule",
     "decay_steps": "linear decay of the rate to zero over the last N steps",
     "ema_decay": "moving average of the weights that is validated and saved (0: off; capped "
-    "at (1 + step) / (10 + step), so 0.998 applies from step 4490)",
+    "at (1 + step) / (W + step), W = --ema-warmup)",
+    "ema_warmup": "W of the average's cap: 10 (TensorFlow's) reaches 0.998 at step 4490; 2 "
+    "averages all weights so far until the decay is reached",
     "grad_clip": "clip the gradient norm (0: off)",
     "val_every": "steps between validations",
     "val_rotations": "test-time rotations averaged in validation",
@@ -112,8 +114,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
             )
         else:
             kind = {"int": positive_int, "float": finite_float}.get(str(field.type), str)
-            if field.name in ("decay_steps",):
-                kind = int
+            if field.name in ("decay_steps", "seed"):
+                kind = nonnegative_int
             parser.add_argument(
                 flag,
                 type=kind,

@@ -74,7 +74,11 @@ class TrainConfig:
     """Linear decay of the learning rate to zero over the last ``decay_steps`` steps."""
     ema_decay: float = 0.0
     """Decay of the moving average of weights that is validated and saved; 0: none. Step s
-    (from 0) uses min(ema_decay, (1 + s) / (10 + s)): 0.995 at step 1800, 0.998 from 4490."""
+    (from 0) uses min(ema_decay, (1 + s) / (ema_warmup + s))."""
+    ema_warmup: int = 10
+    """How fast the average's decay rises to ``ema_decay``: with 10 (TensorFlow's) it is 0.995
+    at step 1800 and reaches 0.998 at step 4490; with 2 the average is the plain mean of all
+    weights so far until the decay is reached (0.998 from step 498)."""
     grad_clip: float = 1.0
     val_every: int = 250
     val_rotations: int = 1
@@ -114,6 +118,11 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.ema_decay: expected 0 <= decay < 1, got {self.ema_decay}"
             )
+        if self.ema_warmup < 2:
+            raise ValueError(
+                f"TrainConfig.ema_warmup: expected at least 2 (1 would freeze the average at "
+                f"the initial weights), got {self.ema_warmup}"
+            )
 
 
 def noam_rate(step: int, config: TrainConfig, d_model: int) -> float:
@@ -127,6 +136,20 @@ def noam_rate(step: int, config: TrainConfig, d_model: int) -> float:
     if config.decay_steps and step >= config.steps - config.decay_steps:
         rate *= max(config.steps - step, 0) / config.decay_steps
     return rate
+
+
+def update_average(average: nn.Module, model: nn.Module, step: int, config: TrainConfig) -> None:
+    """Move the weight average toward ``model`` after 0-based ``step`` (``TrainConfig.ema_*``).
+
+    The decay starts low, so the start's weights fade out quickly. Buffers (batch-norm
+    statistics) are not averaged: the average takes the current ones.
+    """
+    decay = min(config.ema_decay, (1 + step) / (config.ema_warmup + step))
+    with torch.no_grad():
+        for kept, current in zip(average.parameters(), model.parameters(), strict=True):
+            kept.lerp_(current, 1.0 - decay)
+        for kept, current in zip(average.buffers(), model.buffers(), strict=True):
+            kept.copy_(current)
 
 
 def _tensors(batch: SceneBatch) -> dict[str, torch.Tensor]:
@@ -415,14 +438,7 @@ def train(
             nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         if ema is not None:
-            # A short average early on, so the start's weights fade out quickly.
-            decay = min(config.ema_decay, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for average, current in zip(ema.parameters(), model.parameters(), strict=True):
-                    average.lerp_(current, 1.0 - decay)
-                # Buffers (batch-norm statistics) are not averaged: take the current ones.
-                for average, current in zip(ema.buffers(), model.buffers(), strict=True):
-                    average.copy_(current)
+            update_average(ema, model, step, config)
         step += 1
         loss_value = float(loss.detach())
         if writer is not None:

@@ -12,7 +12,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from s2t_gym.cli import main
+from s2t_gym.cli import build_parser, main
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.predictors import make_predictor
@@ -26,6 +26,7 @@ from s2t_gym.training import (
     noam_rate,
     train,
     trajectory_loss,
+    update_average,
 )
 
 torch.set_num_threads(1)
@@ -203,6 +204,28 @@ def test_training_lowers_the_loss_and_writes_loadable_checkpoints(tmp_path, wind
     assert torch.load(tmp_path / "m.pt", weights_only=True)["step"] == best["step"]
 
 
+@pytest.mark.parametrize("warmup", [2, 10])
+def test_weight_average_rises_to_its_decay(warmup):
+    config = TrainConfig(ema_decay=0.9, ema_warmup=warmup)
+    model = torch.nn.Linear(1, 1, bias=False)
+    average = torch.nn.Linear(1, 1, bias=False)
+    values = [float(v) for v in range(1, 101)]
+    average.weight.data.fill_(0.0)
+    expected = 0.0
+    for step, value in enumerate(values):
+        model.weight.data.fill_(value)
+        update_average(average, model, step, config)
+        decay = min(0.9, (1 + step) / (warmup + step))
+        expected = decay * expected + (1 - decay) * value
+        if warmup == 2 and decay < 0.9:
+            # Until the decay is reached, the plain mean of the start (0) and every step so far.
+            assert math.isclose(expected, sum(values[: step + 1]) / (step + 2))
+        assert math.isclose(float(average.weight), expected, rel_tol=1e-6)
+    assert (1 + 99) / (warmup + 99) > 0.9  # the decay was reached
+    with pytest.raises(ValueError, match="ema_warmup"):
+        TrainConfig(ema_decay=0.9, ema_warmup=1)
+
+
 def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path, windows):
     # Lengthened, with a final decay that starts after the steps already taken.
     config = TrainConfig(steps=6, decay_steps=2, ema_decay=0.9, **FAST)
@@ -346,3 +369,13 @@ def test_vehicles_only_validation_still_selects_checkpoints(tmp_path, windows, h
     assert len(scores) == 3 and all(math.isfinite(s) for s in scores)
     assert summary["best"][SELECTION_KEY] == min(scores)
     assert summary["best_step"] == summary["history"][int(np.argmin(scores))]["step"]
+
+
+def test_cli_train_accepts_zero_where_zero_means_something(capsys):
+    parser = build_parser("train")
+    args = parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", "--seed", "0"])
+    assert args.seed == 0 and args.decay_steps == 0
+    assert parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt"]).seed == 0
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", "--seed", "-1"])
+    assert "--seed: expected an integer >= 0, got -1" in capsys.readouterr().err
