@@ -47,6 +47,7 @@ _HELP = {
     "ema_warmup": "W of the average's cap: 10 (TensorFlow's) reaches 0.998 at step 4490; 2 "
     "averages all weights so far until the decay is reached",
     "grad_clip": "clip the gradient norm (0: off)",
+    "weight_decay": "decoupled weight decay of every weight (AdamW; 0: plain Adam)",
     "val_every": "steps between validations",
     "val_rotations": "test-time rotations averaged in validation",
     "checkpoint_every": "steps between resumable checkpoints",

@@ -80,6 +80,8 @@ class TrainConfig:
     at step 1800 and reaches 0.998 at step 4490; with 2 the average is the plain mean of all
     weights so far until the decay is reached (0.998 from step 498)."""
     grad_clip: float = 1.0
+    weight_decay: float = 0.0
+    """Decoupled weight decay (AdamW) on every weight; 0: plain Adam."""
     val_every: int = 250
     val_rotations: int = 1
     checkpoint_every: int = 50
@@ -117,6 +119,10 @@ class TrainConfig:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(
                 f"TrainConfig.ema_decay: expected 0 <= decay < 1, got {self.ema_decay}"
+            )
+        if not self.weight_decay >= 0.0:
+            raise ValueError(
+                f"TrainConfig.weight_decay: expected a decay >= 0, got {self.weight_decay}"
             )
         if self.ema_warmup < 2:
             raise ValueError(
@@ -332,7 +338,10 @@ def train(
     torch.manual_seed(config.seed)
     model = cls.model_class(model_config).to(device)
     ema = copy.deepcopy(model) if config.ema_decay else None
-    optimizer = torch.optim.Adam(model.parameters(), lr=0.0, betas=(0.9, 0.98), eps=1e-9)
+    adam = torch.optim.AdamW if config.weight_decay else torch.optim.Adam
+    optimizer = adam(
+        model.parameters(), lr=0.0, betas=(0.9, 0.98), eps=1e-9, weight_decay=config.weight_decay
+    )
     summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
     step = 0
     d_model = int(getattr(model_config, "d_model", 32))

@@ -245,6 +245,20 @@ def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path, windows):
     assert _weights_equal(a["optimizer"]["state"][0], b["optimizer"]["state"][0])
 
 
+def test_weight_decay_shrinks_the_weights(tmp_path, windows):
+    norms = {}
+    for decay in (0.0, 0.5):
+        config = TrainConfig(steps=3, weight_decay=decay, **FAST)
+        out = tmp_path / f"wd{decay}.pt"
+        train("s2tnet", windows, None, out, config, SMALL, progress=False)
+        state = torch.load(f"{out}.state.pt", weights_only=True)
+        assert state["optimizer"]["param_groups"][0]["weight_decay"] == decay
+        norms[decay] = sum(float(w.norm() ** 2) for w in state["model"].values())
+    assert norms[0.5] < norms[0.0]
+    with pytest.raises(ValueError, match="weight_decay"):
+        TrainConfig(weight_decay=-0.1)
+
+
 def test_resume_refuses_changed_settings(tmp_path, windows):
     train(
         "s2tnet",
