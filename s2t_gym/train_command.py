@@ -37,6 +37,7 @@ _HELP = {
     "rotate": "random rotation of every scene",
     "rotation_step": "degrees: rotate by random multiples of it only (90: keep a street grid's "
     "directions); 0: any angle",
+    "rotation_jitter": "degrees: with --rotation-step, a further random turn within +-this",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",

@@ -64,6 +64,8 @@ class TrainConfig:
     rotation_step: float = 0.0
     """Degrees; > 0: turn scenes by random multiples of it only (90 keeps a street grid's
     four directions, a prior the uniform rotation of 0 wipes out)."""
+    rotation_jitter: float = 0.0
+    """Degrees: with ``rotation_step``, a further random turn within +-this (near the grid)."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"
@@ -111,6 +113,16 @@ class TrainConfig:
                 raise ValueError(
                     "TrainConfig.rotation_step is set but rotate is False: drop one of the two"
                 )
+        if not 0.0 <= self.rotation_jitter <= 180.0:
+            raise ValueError(
+                f"TrainConfig.rotation_jitter: expected 0 to 180 degrees, got "
+                f"{self.rotation_jitter}"
+            )
+        if self.rotation_jitter > 0 and not self.rotation_step > 0:
+            raise ValueError(
+                "TrainConfig.rotation_jitter needs rotation_step (any angle is already drawn "
+                "without it): set rotation_step, e.g. 90"
+            )
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(
@@ -242,17 +254,24 @@ def trajectory_loss(
 
 
 def augment(
-    batch: dict[str, torch.Tensor], generator: torch.Generator, step_degrees: float = 0.0
+    batch: dict[str, torch.Tensor],
+    generator: torch.Generator,
+    step_degrees: float = 0.0,
+    jitter_degrees: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """Turn every scene by its own random angle about the scene centre (a true rotation).
 
-    Any angle when ``step_degrees`` is 0, else a random multiple of ``step_degrees``.
+    Any angle when ``step_degrees`` is 0, else a random multiple of ``step_degrees`` plus a
+    uniform turn within +-``jitter_degrees``.
     """
     scenes = batch["history"].shape[0]
     if step_degrees > 0:
         turns = round(360.0 / step_degrees)
         multiple = torch.randint(turns, (scenes,), generator=generator)
         angle = multiple.to(torch.float32) * math.radians(step_degrees)
+        if jitter_degrees > 0:
+            jitter = torch.rand(scenes, generator=generator) * 2 - 1
+            angle = angle + jitter * math.radians(jitter_degrees)
     else:
         angle = torch.rand(scenes, generator=generator) * (2 * math.pi)
     out = dict(batch)
@@ -434,7 +453,7 @@ def train(
         torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
         batch = data.batch(index)
         if config.rotate:
-            batch = augment(batch, generator, config.rotation_step)
+            batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
         batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)

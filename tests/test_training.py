@@ -106,6 +106,17 @@ def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
         TrainConfig(rotation_step=100.0)
     with pytest.raises(ValueError, match="rotate is False"):
         TrainConfig(rotation_step=90.0, rotate=False)
+    # A jitter keeps every turn within its range of a right angle, and not on it.
+    jittered = augment(batch, torch.Generator().manual_seed(0), 90.0, jitter_degrees=10.0)
+    new = jittered["history"][..., :2][mask]
+    angle = torch.atan2(new[far, 1], new[far, 0]) - torch.atan2(xy[far, 1], xy[far, 0])
+    off = torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4  # from the nearest
+    assert off.abs().max() <= math.radians(10.0) + 1e-3
+    assert off.abs().max() > math.radians(1.0)
+    with pytest.raises(ValueError, match="needs rotation_step"):
+        TrainConfig(rotation_jitter=10.0)
+    with pytest.raises(ValueError, match="rotation_jitter"):
+        TrainConfig(rotation_step=90.0, rotation_jitter=-1.0)
 
 
 def test_training_turns_scenes_by_the_configured_step(tmp_path, windows):
