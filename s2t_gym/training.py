@@ -4,9 +4,10 @@ The predictor is named in the registry; its class (a ``LearnedPredictor``) gives
 and config classes. The loop: windows of the training files bucketed by agent count and
 padded per batch; a random true rotation of each scene; a masked loss on future positions
 or steps, weighted per category by the metric's weight over the category's frequency; Adam
-with the Noam schedule and an optional final linear decay; an exponential moving average
-of the weights; validation with the official metric on held-out whole files, keeping the
-best checkpoint; TensorBoard logs; atomic checkpoints from which a killed run resumes.
+(AdamW with weight decay) with the Noam or a constant schedule and an optional final linear
+decay; an exponential moving average of the weights; validation with the official metric
+on held-out whole files, keeping the best checkpoint; TensorBoard logs; atomic checkpoints
+from which a killed run resumes.
 
 All randomness of a step (batch order, rotations, dropout) is a function of the seed, the
 step and the rank, so a resumed run is the same as an uninterrupted one. Under ``torchrun``
