@@ -38,6 +38,7 @@ _HELP = {
     "rotation_step": "degrees: rotate by random multiples of it only (90: keep a street grid's "
     "directions); 0: any angle",
     "rotation_jitter": "degrees: with --rotation-step, a further random turn within +-this",
+    "agent_dropout": "share of agents removed from each training scene at random",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",
@@ -47,6 +48,8 @@ _HELP = {
     "at (1 + step) / (W + step), W = --ema-warmup)",
     "ema_warmup": "W of the average's cap: 10 (TensorFlow's) reaches 0.998 at step 4490; 2 "
     "averages all weights so far until the decay is reached",
+    "ema_start": "the average follows the model until this step, then averages (with "
+    "--ema-warmup 2: the plain mean of the weights since)",
     "grad_clip": "clip the gradient norm (0: off)",
     "weight_decay": "decoupled weight decay of every weight (AdamW; 0: plain Adam)",
     "val_every": "steps between validations",
@@ -116,7 +119,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
             )
         else:
             kind = {"int": positive_int, "float": finite_float}.get(str(field.type), str)
-            if field.name in ("decay_steps", "seed"):
+            if field.name in ("decay_steps", "seed", "ema_start"):
                 kind = nonnegative_int
             parser.add_argument(
                 flag,

@@ -2,16 +2,17 @@
 
 The predictor is named in the registry; its class (a ``LearnedPredictor``) gives the model
 and config classes. The loop: windows of the training files bucketed by agent count and
-padded per batch; a random true rotation of each scene; a masked loss on future positions
-or steps, weighted per category by the metric's weight over the category's frequency; Adam
-(AdamW with weight decay) with the Noam or a constant schedule and an optional final linear
-decay; an exponential moving average of the weights; validation with the official metric
-on held-out whole files, keeping the best checkpoint; TensorBoard logs; atomic checkpoints
+padded per batch; a random true rotation of each scene (and, optionally, agents removed at
+random); a masked loss on future positions or steps, weighted per category by the metric's
+weight over the category's frequency; Adam (AdamW with weight decay) with the Noam or a
+constant schedule and an optional final linear decay; an exponential moving average of the
+weights (or their plain mean from a given step); validation with the official metric on
+held-out whole files, keeping the best checkpoint; TensorBoard logs; atomic checkpoints
 from which a killed run resumes.
 
-All randomness of a step (batch order, rotations, dropout) is a function of the seed, the
-step and the rank, so a resumed run is the same as an uninterrupted one. Under ``torchrun``
-the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU).
+All randomness of a step (batch order, rotations, removed agents, dropout) is a function of
+the seed, the step and the rank, so a resumed run is the same as an uninterrupted one. Under
+``torchrun`` the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU).
 """
 
 from __future__ import annotations
@@ -67,6 +68,9 @@ class TrainConfig:
     four directions, a prior the uniform rotation of 0 wipes out)."""
     rotation_jitter: float = 0.0
     """Degrees: with ``rotation_step``, a further random turn within +-this (near the grid)."""
+    agent_dropout: float = 0.0
+    """Share of the agents removed from each training scene at random, so the model sees
+    each agent among changing neighbours; 0: none (and nothing drawn)."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"
@@ -77,11 +81,15 @@ class TrainConfig:
     """Linear decay of the learning rate to zero over the last ``decay_steps`` steps."""
     ema_decay: float = 0.0
     """Decay of the moving average of weights that is validated and saved; 0: none. Step s
-    (from 0) uses min(ema_decay, (1 + s) / (ema_warmup + s))."""
+    (from 0, or from ``ema_start``) uses min(ema_decay, (1 + s) / (ema_warmup + s))."""
     ema_warmup: int = 10
     """How fast the average's decay rises to ``ema_decay``: with 10 (TensorFlow's) it is 0.995
     at step 1800 and reaches 0.998 at step 4490; with 2 the average is the plain mean of all
     weights so far until the decay is reached (0.998 from step 498)."""
+    ema_start: int = 0
+    """The average follows the model until this step, then averages from it on (s counts from
+    it): with ``ema_warmup`` 2 and a decay near 1 it is the plain mean of the weights since
+    (stochastic weight averaging)."""
     grad_clip: float = 1.0
     weight_decay: float = 0.0
     """Decoupled weight decay (AdamW) on every weight; 0: plain Adam."""
@@ -124,6 +132,10 @@ class TrainConfig:
                 "TrainConfig.rotation_jitter needs rotation_step (any angle is already drawn "
                 "without it): set rotation_step, e.g. 90"
             )
+        if not 0.0 <= self.agent_dropout < 1.0:
+            raise ValueError(
+                f"TrainConfig.agent_dropout: expected a share in [0, 1), got {self.agent_dropout}"
+            )
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(
@@ -137,6 +149,8 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.weight_decay: expected a decay >= 0, got {self.weight_decay}"
             )
+        if self.ema_start < 0:
+            raise ValueError(f"TrainConfig.ema_start: expected a step >= 0, got {self.ema_start}")
         if self.ema_warmup < 2:
             raise ValueError(
                 f"TrainConfig.ema_warmup: expected at least 2 (1 would freeze the average at "
@@ -163,7 +177,8 @@ def update_average(average: nn.Module, model: nn.Module, step: int, config: Trai
     The decay starts low, so the start's weights fade out quickly. Buffers (batch-norm
     statistics) are not averaged: the average takes the current ones.
     """
-    decay = min(config.ema_decay, (1 + step) / (config.ema_warmup + step))
+    since = step - config.ema_start
+    decay = min(config.ema_decay, (1 + since) / (config.ema_warmup + since)) if since >= 0 else 0
     with torch.no_grad():
         for kept, current in zip(average.parameters(), model.parameters(), strict=True):
             kept.lerp_(current, 1.0 - decay)
@@ -278,6 +293,24 @@ def augment(
     out = dict(batch)
     out["history"] = rotate_history(batch["history"], angle)
     out["future"] = rotate_xy(batch["future"], angle[:, None, None])
+    return out
+
+
+def drop_agents(
+    batch: dict[str, torch.Tensor], generator: torch.Generator, share: float
+) -> dict[str, torch.Tensor]:
+    """Remove each agent slot with probability ``share``: it holds padding's values from then
+    on (masks off, zeros), so it is neither an input to the others nor scored. The slots
+    left keep their places: the batch may have holes, which every model masks out."""
+    history = batch["history"]  # (B, N, T, F)
+    kept = torch.rand(history.shape[:2], generator=generator) >= share  # (B, N)
+    out = dict(batch)
+    out["history"] = history * kept[:, :, None, None]
+    out["history_mask"] = batch["history_mask"] & kept[:, :, None]
+    out["future"] = batch["future"] * kept[:, :, None, None]
+    out["future_mask"] = batch["future_mask"] & kept[:, :, None]
+    out["category"] = batch["category"] * kept
+    out["future_category"] = batch["future_category"] * kept[:, :, None]
     return out
 
 
@@ -455,6 +488,8 @@ def train(
         batch = data.batch(index)
         if config.rotate:
             batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
+        if config.agent_dropout:
+            batch = drop_agents(batch, generator, config.agent_dropout)
         batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)

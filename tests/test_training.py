@@ -23,6 +23,7 @@ from s2t_gym.training import (
     WindowSet,
     augment,
     category_weights,
+    drop_agents,
     noam_rate,
     train,
     trajectory_loss,
@@ -113,6 +114,11 @@ def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
     off = torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4  # from the nearest
     assert off.abs().max() <= math.radians(10.0) + 1e-3
     assert off.abs().max() > math.radians(1.0)
+    # No jitter draws nothing more, so recipes from before the setting repeat their batches.
+    turns_only, unjittered = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    torch.randint(4, (32,), generator=turns_only)
+    augment(batch, unjittered, 90.0, jitter_degrees=0.0)
+    assert torch.equal(unjittered.get_state(), turns_only.get_state())
     with pytest.raises(ValueError, match="needs rotation_step"):
         TrainConfig(rotation_jitter=10.0)
     with pytest.raises(ValueError, match="rotation_jitter"):
@@ -134,6 +140,46 @@ def test_training_turns_scenes_by_the_configured_step(tmp_path, windows):
         weights[name] = summary["model"].state_dict()
     assert _weights_equal(weights["full_turns"], weights["none"])
     assert not _weights_equal(weights["any_angle"], weights["none"])
+
+
+def test_dropped_agents_become_padding_the_others_do_not_see(windows):
+    batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
+    dropped = drop_agents(batch, torch.Generator().manual_seed(0), share=0.3)
+    real = batch["history_mask"].any(-1)  # (B, N)
+    kept = dropped["history_mask"].any(-1)
+    removed = real & ~kept
+    assert 0.2 < removed.sum() / real.sum() < 0.4
+    assert not dropped["future_mask"][removed].any() and not dropped["history"][removed].any()
+    assert (dropped["category"][removed] == 0).all()
+    for key in batch:
+        assert torch.equal(dropped[key][kept], batch[key][kept])
+    # The kept agents are predicted as if the removed ones had never been in the scene.
+    model = make_predictor("s2tnet", checkpoint="heldout").model.eval()
+    with torch.no_grad():
+        holes = model(dropped["history"], dropped["history_mask"], dropped["category"])
+        for b in range(8):
+            keep = kept[b].nonzero()[:, 0]
+            alone = model(
+                batch["history"][b : b + 1, keep],
+                batch["history_mask"][b : b + 1, keep],
+                batch["category"][b : b + 1, keep],
+            )
+            torch.testing.assert_close(alone[0], holes[b, keep], atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="agent_dropout"):
+        TrainConfig(agent_dropout=1.0)
+
+
+def test_training_removes_agents_when_asked(tmp_path, windows):
+    few = windows[np.arange(0, 32, 2)]
+    recipe = {"steps": 2, "batch_size": 16, "warmup": 1, "lr_scale": 0.1, "val_every": 2}
+    weights = {}
+    for share in (0.0, 0.5):
+        config = TrainConfig(**recipe, agent_dropout=share)
+        summary = train(
+            "s2tnet", few, None, tmp_path / f"{share}.pt", config, SMALL, progress=False
+        )
+        weights[share] = summary["model"].state_dict()
+    assert not _weights_equal(weights[0.5], weights[0.0])
 
 
 def test_category_weights_follow_the_metric(windows):
@@ -235,6 +281,25 @@ def test_weight_average_rises_to_its_decay(warmup):
     assert (1 + 99) / (warmup + 99) > 0.9  # the decay was reached
     with pytest.raises(ValueError, match="ema_warmup"):
         TrainConfig(ema_decay=0.9, ema_warmup=1)
+
+
+def test_weight_average_from_a_later_step_is_the_mean_of_the_weights_since():
+    config = TrainConfig(ema_decay=0.9999, ema_warmup=2, ema_start=50)
+    model = torch.nn.Linear(1, 1, bias=False)
+    average = torch.nn.Linear(1, 1, bias=False)
+    values = [float(v) ** 2 for v in range(1, 101)]
+    for step, value in enumerate(values):
+        model.weight.data.fill_(value)
+        update_average(average, model, step, config)
+        if step < 50:
+            assert float(average.weight) == value  # follows the model
+        else:
+            # The weights of step 49 (where the average stood) and of every step since.
+            assert math.isclose(
+                float(average.weight), sum(values[49 : step + 1]) / (step - 48), rel_tol=1e-6
+            )
+    with pytest.raises(ValueError, match="ema_start"):
+        TrainConfig(ema_start=-1)
 
 
 def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path, windows):
@@ -398,8 +463,10 @@ def test_vehicles_only_validation_still_selects_checkpoints(tmp_path, windows, h
 
 def test_cli_train_accepts_zero_where_zero_means_something(capsys):
     parser = build_parser("train")
-    args = parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", "--seed", "0"])
-    assert args.seed == 0 and args.decay_steps == 0
+    given = ["--seed", "0", "--ema-start", "0", "--agent-dropout", "0"]
+    args = parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", *given])
+    assert args.seed == 0 and args.decay_steps == 0 and args.ema_start == 0
+    assert args.agent_dropout == 0.0
     assert parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt"]).seed == 0
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", "--seed", "-1"])

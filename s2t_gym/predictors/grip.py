@@ -331,10 +331,18 @@ class Grip(nn.Module):
                 nn.init.zeros_(decoder.output.bias)
 
     def features(
-        self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
+        self,
+        history: torch.Tensor,
+        history_mask: torch.Tensor,
+        category: torch.Tensor,
+        step: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """(B, N, T, F), (B, N, T) bool, (B, N) int -> (B, N, T, C_in) model inputs."""
-        step = displacement_features(history, history_mask)  # (B, N, T, 2)
+        """(B, N, T, F), (B, N, T) bool, (B, N) int -> (B, N, T, C_in) model inputs.
+
+        ``step``: the (B, N, T, 2) displacement features, where the caller has them already.
+        """
+        if step is None:
+            step = displacement_features(history, history_mask)  # (B, N, T, 2)
         present = history_mask.unsqueeze(-1).to(history.dtype)  # (B, N, T, 1)
         # Wrapped, since rotations may leave it anywhere; ignored at missing frames.
         heading = torch.remainder(history[..., HEADING : HEADING + 1] + math.pi, 2 * math.pi)
@@ -390,7 +398,8 @@ class Grip(nn.Module):
             self.config.neighbour_distance,
             self.config.max_hop,
         )  # (B, K, N, N)
-        x = self.input_norm(self.features(history, history_mask, category), mask)
+        step = displacement_features(history, history_mask)  # (B, N, T, 2)
+        x = self.input_norm(self.features(history, history_mask, category, step), mask)
         for block, importance in zip(self.blocks, self.edge_importance, strict=True):
             if not self.config.local_graph:
                 graph = (fixed + importance[:, :n, :n]) * pair  # (B, K, N, N)
@@ -400,7 +409,7 @@ class Grip(nn.Module):
 
         last_xy, velocity = last_position_and_velocity(history, history_mask)  # (B, N, 2) x2
         # Decode only agents present at the last frame, the ones scored (as published).
-        displacement = displacement_features(history, history_mask)[present]  # (R, T, 2)
+        displacement = step[present]  # (R, T, 2)
         start = velocity[present] if self.config.start_at_cv else displacement[:, -1]  # (R, 2)
         encoded = x[present]  # (R, T, C)
         if self.config.agent_frame:
