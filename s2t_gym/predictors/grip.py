@@ -32,11 +32,13 @@ makes the model learn faster and overfit sooner, so its recipe stops at 1800 ste
 decoder GRU twice as wide (``hidden=120``) then reaches 0.885 x. The extra inputs, no
 better than the published ones in the scene frame, help in the agent frame together with a
 loss weighted like the metric (``--category-weights``): 0.875 x; at three times the
-published learning rate (``--lr 3e-3``), 0.858 x (0.854 to 0.866 x over three seeds).
-The shipped ApolloScape weights use ``published=False``, ``start_at_cv=True``,
-``agent_frame=True`` and ``hidden=120``, trained with that loss and rate on scenes turned by
-right angles only (``--rotation-step 90``: the recordings' streets form a grid, and a
-half-turn keeps it), and average the scene and its half-turn.
+published learning rate (``--lr 3e-3``), 0.859 x over three seeds; with a fifth of each
+training scene's agents removed at random (``--agent-dropout 0.2``: changing neighbours,
+against the overfitting that set in after 1200 steps), 0.848 x over four seeds (0.841 to
+0.853 x). The shipped ApolloScape weights use ``published=False``, ``start_at_cv=True``,
+``agent_frame=True`` and ``hidden=120``, trained with that loss, rate and agent dropout on
+scenes turned by right angles only (``--rotation-step 90``: the recordings' streets form a
+grid, and a half-turn keeps it), and average the scene and its half-turn.
 
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
