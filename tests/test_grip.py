@@ -15,7 +15,13 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity, make_predictor, registered_predictors
-from s2t_gym.predictors.grip import Grip, GripConfig, GripPredictor, neighbour_graph
+from s2t_gym.predictors.grip import (
+    Grip,
+    GripConfig,
+    GripPredictor,
+    displacement_features,
+    neighbour_graph,
+)
 from s2t_gym.predictors.learned import rotate_history, rotate_xy
 from s2t_gym.training import TrainConfig, WindowSet, train, trajectory_loss
 
@@ -169,8 +175,11 @@ def test_improved_inputs_turn_with_the_scene(scenes: SceneBatch) -> None:
     grip = model(GripConfig(published=False))
     history, mask, category = tensors(scenes)
     angle = torch.full((scenes.batch_size,), 2.0)
-    plain = grip.features(history, mask, category)  # (B, N, T, C)
-    turned = grip.features(rotate_history(history, angle), mask, category)
+    turned_history = rotate_history(history, angle)
+    plain = grip.features(history, mask, category, displacement_features(history, mask))
+    turned = grip.features(
+        turned_history, mask, category, displacement_features(turned_history, mask)
+    )  # (B, N, T, C)
     turn = angle[:, None, None]
     torch.testing.assert_close(turned[..., :2], rotate_xy(plain[..., :2], turn), atol=1e-4, rtol=0)
     torch.testing.assert_close(

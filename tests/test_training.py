@@ -165,6 +165,15 @@ def test_dropped_agents_become_padding_the_others_do_not_see(windows):
                 batch["category"][b : b + 1, keep],
             )
             torch.testing.assert_close(alone[0], holes[b, keep], atol=1e-4, rtol=0)
+    # GRIP++'s graph weights are tied to slots, so it cannot be compared with a compacted
+    # scene; instead, whatever the holes hold never reaches the kept agents.
+    grip = make_predictor("grip", checkpoint="heldout").model.eval()
+    noisy = dropped["history"].clone()
+    noisy[removed] = torch.randn(noisy[removed].shape, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        clean = grip(dropped["history"], dropped["history_mask"], dropped["category"])
+        filled = grip(noisy, dropped["history_mask"], dropped["category"])
+    torch.testing.assert_close(filled[kept], clean[kept])
     with pytest.raises(ValueError, match="agent_dropout"):
         TrainConfig(agent_dropout=1.0)
 

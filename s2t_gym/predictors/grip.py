@@ -337,14 +337,10 @@ class Grip(nn.Module):
         history: torch.Tensor,
         history_mask: torch.Tensor,
         category: torch.Tensor,
-        step: torch.Tensor | None = None,
+        step: torch.Tensor,
     ) -> torch.Tensor:
-        """(B, N, T, F), (B, N, T) bool, (B, N) int -> (B, N, T, C_in) model inputs.
-
-        ``step``: the (B, N, T, 2) displacement features, where the caller has them already.
-        """
-        if step is None:
-            step = displacement_features(history, history_mask)  # (B, N, T, 2)
+        """(B, N, T, F), (B, N, T) bool, (B, N) int and the (B, N, T, 2) displacement features
+        -> (B, N, T, C_in) model inputs."""
         present = history_mask.unsqueeze(-1).to(history.dtype)  # (B, N, T, 1)
         # Wrapped, since rotations may leave it anywhere; ignored at missing frames.
         heading = torch.remainder(history[..., HEADING : HEADING + 1] + math.pi, 2 * math.pi)
