@@ -32,6 +32,7 @@ from machine import machine  # noqa: E402
 
 from s2t_gym.cli import write_json_atomic  # noqa: E402
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files  # noqa: E402
+from s2t_gym.data.scenes import SceneBatch  # noqa: E402
 from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
 from s2t_gym.metrics import DisplacementMetrics  # noqa: E402
 from s2t_gym.predictors.constant_velocity import ConstantVelocity  # noqa: E402
@@ -79,16 +80,26 @@ def recipe(steps: int, seed: int) -> TrainConfig:
     )
 
 
-def train_row(task: tuple[int, int, int, str | None, Path]) -> dict[str, object]:
-    """Train one (row, seed) in this process (one thread); its best validation scores."""
-    row, seed, steps, data_dir, out_dir = task
+# Each worker process reads the windows once (``load_worker_data``) for all its rows.
+_worker_windows: dict[str, SceneBatch] = {}
+
+
+def load_worker_data(data_dir: str | None) -> None:
+    """Pool initializer: one thread, and the training and held-out windows of this worker."""
     torch.set_num_threads(1)
     files = [f for f in train_files(data_dir) if f.name not in VALIDATION_FILES]
+    _worker_windows["train"] = load_windows(files)
+    _worker_windows["held_out"] = load_windows(select_files(data_dir, VALIDATION_FILES))
+
+
+def train_row(task: tuple[int, int, int, Path]) -> dict[str, object]:
+    """Train one (row, seed) in this worker; its best validation scores."""
+    row, seed, steps, out_dir = task
     name, changes, paper = ROWS[row]
     summary = train(
         "s2tnet",
-        load_windows(files),
-        load_windows(select_files(data_dir, VALIDATION_FILES)),
+        _worker_windows["train"],
+        _worker_windows["held_out"],
         out_dir / f"row{row}_seed{seed}.pt",
         recipe(steps, seed),
         S2TNetConfig(**changes),
@@ -125,7 +136,7 @@ def main() -> None:
     cv = DisplacementMetrics()
     cv.update_scenes(ConstantVelocity().predict(held_out.observation()), held_out)
     tasks = [
-        (row, seed, args.steps, args.data_dir, args.out_dir)
+        (row, seed, args.steps, args.out_dir)
         for row in args.rows
         for seed in range(args.seeds if row == FULL_MODEL else 1)
     ]
@@ -139,7 +150,10 @@ def main() -> None:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict[str, object]] = {}
-    with multiprocessing.get_context("spawn").Pool(min(args.jobs, len(tasks))) as pool:
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(
+        min(args.jobs, len(tasks)), initializer=load_worker_data, initargs=(args.data_dir,)
+    ) as pool:
         for done in pool.imap_unordered(train_row, tasks):
             key = f"{done['row']}" + (f" seed {done['seed']}" if done["seed"] else "")
             rows[key] = done
