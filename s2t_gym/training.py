@@ -302,15 +302,11 @@ def drop_agents(
     """Remove each agent slot with probability ``share``: it holds padding's values from then
     on (masks off, zeros), so it is neither an input to the others nor scored. The slots
     left keep their places: the batch may have holes, which every model masks out."""
-    history = batch["history"]  # (B, N, T, F)
-    kept = torch.rand(history.shape[:2], generator=generator) >= share  # (B, N)
-    out = dict(batch)
-    out["history"] = history * kept[:, :, None, None]
-    out["history_mask"] = batch["history_mask"] & kept[:, :, None]
-    out["future"] = batch["future"] * kept[:, :, None, None]
-    out["future_mask"] = batch["future_mask"] & kept[:, :, None]
-    out["category"] = batch["category"] * kept
-    out["future_category"] = batch["future_category"] * kept[:, :, None]
+    kept = torch.rand(batch["history"].shape[:2], generator=generator) >= share  # (B, N)
+    out = {}
+    for key, value in batch.items():  # every value is (B, N, ...)
+        slot_kept = kept.view(*kept.shape, *[1] * (value.dim() - 2))
+        out[key] = value & slot_kept if value.dtype == torch.bool else value * slot_kept
     return out
 
 

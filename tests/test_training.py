@@ -153,6 +153,7 @@ def test_dropped_agents_become_padding_the_others_do_not_see(windows):
     assert (dropped["category"][removed] == 0).all()
     for key in batch:
         assert torch.equal(dropped[key][kept], batch[key][kept])
+        assert not dropped[key][removed].any(), key
     # The kept agents are predicted as if the removed ones had never been in the scene.
     model = make_predictor("s2tnet", checkpoint="heldout").model.eval()
     with torch.no_grad():
