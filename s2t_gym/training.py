@@ -3,17 +3,16 @@
 The predictor is named in the registry; its class (a ``LearnedPredictor``) gives the model
 and config classes. The loop: windows of the training files bucketed by agent count and
 padded per batch; a random true rotation of each scene (and, optionally, agents removed at
-random, histories cut short, scenes moved and stretched); a masked loss on future positions
-or steps, weighted per category by the metric's weight over the category's frequency; Adam
-(AdamW with weight decay) with the Noam or a constant schedule and an optional final linear
-decay; an exponential moving average of the weights (or their plain mean from a given
-step); validation with the official metric on held-out whole files, keeping the best
-checkpoint; TensorBoard logs; atomic checkpoints from which a killed run resumes.
+random); a masked loss on future positions or steps, weighted per category by the metric's
+weight over the category's frequency; Adam (AdamW with weight decay) with the Noam or a
+constant schedule and an optional final linear decay; an exponential moving average of the
+weights (or their plain mean from a given step); validation with the official metric on
+held-out whole files, keeping the best checkpoint; TensorBoard logs; atomic checkpoints
+from which a killed run resumes.
 
-All randomness of a step (batch order, rotations, removed agents, cuts, moves, dropout) is
-a function of the seed, the step and the rank, so a resumed run is the same as an
-uninterrupted one. Under ``torchrun`` the same command trains with DistributedDataParallel
-(gloo on CPU, nccl on GPU).
+All randomness of a step (batch order, rotations, removed agents, dropout) is a function of
+the seed, the step and the rank, so a resumed run is the same as an uninterrupted one. Under
+``torchrun`` the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU).
 """
 
 from __future__ import annotations
@@ -33,7 +32,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from s2t_gym.data.scenes import SceneBatch, X, Y
+from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.metrics import CATEGORY_WEIGHTS, DisplacementMetrics
 from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import (
@@ -72,15 +71,6 @@ class TrainConfig:
     agent_dropout: float = 0.0
     """Share of the agents removed from each training scene at random, so the model sees
     each agent among changing neighbours; 0: none (and nothing drawn)."""
-    history_cut: float = 0.0
-    """Share of the agents of each training scene whose history is cut to its last 1 to 5
-    frames at random, as if they had come into view later; 0: none."""
-    shift: float = 0.0
-    """Metres: move every training scene by a random offset within a disk of this radius, so
-    positions relative to the scene centre cannot be learned by heart; 0: none."""
-    stretch: float = 0.0
-    """Scale every training scene's positions about its centre by a random factor in
-    [1 - stretch, 1 + stretch] (speeds and gaps with them, agents' sizes not); 0: none."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"
@@ -146,14 +136,6 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.agent_dropout: expected a share in [0, 1), got {self.agent_dropout}"
             )
-        if not 0.0 <= self.history_cut <= 1.0:
-            raise ValueError(
-                f"TrainConfig.history_cut: expected a share in [0, 1], got {self.history_cut}"
-            )
-        if not 0.0 <= self.shift:
-            raise ValueError(f"TrainConfig.shift: expected metres >= 0, got {self.shift}")
-        if not 0.0 <= self.stretch < 1.0:
-            raise ValueError(f"TrainConfig.stretch: expected a share in [0, 1), got {self.stretch}")
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(
@@ -325,46 +307,6 @@ def drop_agents(
     for key, value in batch.items():  # every value is (B, N, ...)
         slot_kept = kept.view(*kept.shape, *[1] * (value.dim() - 2))
         out[key] = value & slot_kept if value.dtype == torch.bool else value * slot_kept
-    return out
-
-
-def cut_histories(
-    batch: dict[str, torch.Tensor], generator: torch.Generator, share: float
-) -> dict[str, torch.Tensor]:
-    """Hide the earliest frames of each agent with probability ``share``: it keeps its last
-    1 to 5 frames (uniformly many), the hidden ones hold padding's values (mask off, zeros)."""
-    scenes, agents, frames = batch["history_mask"].shape
-    cut = torch.rand(scenes, agents, generator=generator) < share  # (B, N)
-    kept_frames = torch.randint(1, frames, (scenes, agents), generator=generator)  # (B, N)
-    hidden = cut[..., None] & (torch.arange(frames) < frames - kept_frames[..., None])  # (B, N, T)
-    out = dict(batch)
-    out["history_mask"] = batch["history_mask"] & ~hidden
-    out["history"] = batch["history"] * ~hidden[..., None]
-    return out
-
-
-def move_scenes(
-    batch: dict[str, torch.Tensor], generator: torch.Generator, shift: float, stretch: float
-) -> dict[str, torch.Tensor]:
-    """Scale each scene's positions about its centre by a random factor within 1 +- ``stretch``,
-    then move it by a random offset within a disk of radius ``shift`` metres (uniform over
-    the disk). Headings and sizes stay; unobserved points stay zero."""
-    scenes = batch["history"].shape[0]
-    factor = 1 + stretch * (torch.rand(scenes, generator=generator) * 2 - 1)  # (B,)
-    radius = shift * torch.rand(scenes, generator=generator).sqrt()
-    angle = torch.rand(scenes, generator=generator) * (2 * math.pi)
-    offset = radius[:, None] * torch.stack([torch.cos(angle), torch.sin(angle)], -1)  # (B, 2)
-    factor, offset = (
-        factor[:, None, None, None],
-        offset[:, None, None],
-    )  # (B, 1, 1, 1), (B, 1, 1, 2)
-    out = dict(batch)
-    history = batch["history"].clone()
-    history[..., [X, Y]] = (history[..., [X, Y]] * factor + offset) * batch["history_mask"][
-        ..., None
-    ]
-    out["history"] = history
-    out["future"] = (batch["future"] * factor + offset) * batch["future_mask"][..., None]
     return out
 
 
@@ -544,10 +486,6 @@ def train(
             batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
         if config.agent_dropout:
             batch = drop_agents(batch, generator, config.agent_dropout)
-        if config.history_cut:
-            batch = cut_histories(batch, generator, config.history_cut)
-        if config.shift or config.stretch:
-            batch = move_scenes(batch, generator, config.shift, config.stretch)
         batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)

@@ -23,9 +23,7 @@ from s2t_gym.training import (
     WindowSet,
     augment,
     category_weights,
-    cut_histories,
     drop_agents,
-    move_scenes,
     noam_rate,
     train,
     trajectory_loss,
@@ -192,80 +190,6 @@ def test_training_removes_agents_when_asked(tmp_path, windows):
         )
         weights[share] = summary["model"].state_dict()
     assert not _weights_equal(weights[0.5], weights[0.0])
-
-
-def test_cut_histories_keep_only_their_last_frames(windows):
-    batch = WindowSet(windows[np.arange(16)]).batch(np.arange(16))
-    mask = batch["history_mask"]
-    cut = cut_histories(batch, torch.Generator().manual_seed(0), share=0.5)
-    new_mask = cut["history_mask"]
-    assert torch.equal(new_mask & mask, new_mask)  # nothing unseen becomes seen
-    assert torch.equal(new_mask[:, :, -1], mask[:, :, -1])  # the agents to predict stay
-    changed = (new_mask != mask).any(-1)  # (B, N)
-    full = mask.all(-1)
-    assert 0.3 < float(changed[full].float().mean()) < 0.7
-    # What is hidden is a run of the earliest frames; what stays is untouched.
-    frames = torch.arange(mask.shape[-1])
-    first_kept = torch.where(new_mask, frames, mask.shape[-1]).amin(-1)  # (B, N)
-    assert torch.equal(new_mask, mask & (frames >= first_kept[..., None]))
-    kept_lengths = {int(v) for v in (mask.shape[-1] - first_kept)[changed & full]}
-    assert kept_lengths == {1, 2, 3, 4, 5}
-    assert torch.equal(cut["history"][new_mask], batch["history"][new_mask])
-    assert not cut["history"][~new_mask].any()
-    for key in ("future", "future_mask", "category", "future_category"):
-        assert torch.equal(cut[key], batch[key])
-    assert torch.equal(cut_histories(batch, torch.Generator(), 0.0)["history_mask"], mask)
-    with pytest.raises(ValueError, match="history_cut"):
-        TrainConfig(history_cut=1.5)
-
-
-def test_moved_scenes_keep_their_shape_and_their_padding(windows):
-    batch = WindowSet(windows[np.arange(16)]).batch(np.arange(16))
-    mask, future_mask = batch["history_mask"], batch["future_mask"]
-    moved = move_scenes(batch, torch.Generator().manual_seed(0), shift=10.0, stretch=0.0)
-    stretched = move_scenes(batch, torch.Generator().manual_seed(0), shift=0.0, stretch=0.2)
-    for b in range(16):
-        xy, shifted = batch["history"][b, :, :, :2][mask[b]], moved["history"][b, :, :, :2][mask[b]]
-        offset = shifted - xy  # one offset for every point of the scene, future included
-        torch.testing.assert_close(offset, offset[:1].expand_as(offset), atol=1e-4, rtol=0)
-        assert 0.0 < float(offset[0].norm()) <= 10.0
-        future_offset = moved["future"][b][future_mask[b]] - batch["future"][b][future_mask[b]]
-        torch.testing.assert_close(
-            future_offset, offset[:1].expand_as(future_offset), atol=1e-4, rtol=0
-        )
-        # Stretching scales every position, and so every distance, by one factor near 1.
-        ratio = stretched["history"][b, :, :, :2][mask[b]].norm(dim=-1) / xy.norm(dim=-1)
-        far = xy.norm(dim=-1) > 1.0
-        assert 0.8 <= float(ratio[far][0]) <= 1.2
-        torch.testing.assert_close(
-            ratio[far], ratio[far][:1].expand_as(ratio[far]), atol=1e-4, rtol=0
-        )
-    for out in (moved, stretched):
-        assert torch.equal(out["history"][..., 2:], batch["history"][..., 2:])  # sizes, headings
-        assert not out["history"][..., :2][~mask].any() and not out["future"][~future_mask].any()
-    offsets = (
-        moved["history"][:, :, -1, :2][mask[:, :, -1]]
-        - batch["history"][:, :, -1, :2][mask[:, :, -1]]
-    )
-    assert len({round(float(v), 3) for v in offsets[:, 0]}) > 1, "every scene moved alike"
-    with pytest.raises(ValueError, match="shift"):
-        TrainConfig(shift=-1.0)
-    with pytest.raises(ValueError, match="stretch"):
-        TrainConfig(stretch=1.0)
-
-
-def test_training_moves_and_cuts_only_when_asked(tmp_path, windows):
-    few = windows[np.arange(0, 32, 2)]
-    recipe = {"steps": 2, "batch_size": 16, "warmup": 1, "lr_scale": 0.1, "val_every": 2}
-    weights = {}
-    changes = {"shift": {"shift": 10.0}, "stretch": {"stretch": 0.2}, "cut": {"history_cut": 0.5}}
-    for name, moving in {"none": {}, **changes}.items():
-        config = TrainConfig(**recipe, **moving)
-        summary = train("s2tnet", few, None, tmp_path / f"{name}.pt", config, SMALL, progress=False)
-        weights[name] = summary["model"].state_dict()
-    assert not _weights_equal(weights["shift"], weights["none"])
-    assert not _weights_equal(weights["stretch"], weights["none"])
-    assert not _weights_equal(weights["cut"], weights["none"])
 
 
 def test_category_weights_follow_the_metric(windows):
