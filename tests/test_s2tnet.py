@@ -224,29 +224,6 @@ def test_neighbour_radius_cuts_far_agents_off(scenes):
         assert torch.equal(out[0, others], reference[0, others]) != influences
 
 
-def test_agents_seen_once_can_decode_in_the_scene_frame(scenes):
-    """With first_seen_frame="scene", an agent seen in the last frame only no longer takes
-    its frame from its recorded heading; every other agent's forecast stays the same."""
-    history, mask, category = inputs(scenes)
-    once = mask[:, :, -1] & (mask.sum(dim=-1) == 1)
-    assert once.any(), "the fixture has no agent seen in one frame only"
-    out = {}
-    for frame in ("heading", "scene"):
-        # Coordinates only, so the heading reaches the model through the frame alone.
-        model = random_model(first_seen_frame=frame, features="coordinates")
-        turned = history.clone()
-        turned[..., HEADING] += 1.0
-        with torch.no_grad():
-            out[frame] = model(history, mask, category), model(turned, mask, category)
-    (heading, heading_turned), (scene, scene_turned) = out["heading"], out["scene"]
-    torch.testing.assert_close(scene[~once], heading[~once])
-    assert not torch.allclose(scene[once], heading[once])
-    torch.testing.assert_close(scene_turned[once], scene[once])
-    assert not torch.allclose(heading_turned[once], heading[once])
-    with pytest.raises(ValueError, match="first_seen_frame"):
-        S2TNetConfig(first_seen_frame="north")
-
-
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="sublayer"):
         S2TNetConfig(sublayer="conv")

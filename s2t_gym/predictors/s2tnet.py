@@ -82,10 +82,6 @@ class S2TNetConfig:
     """Decode in each agent's own frame (x along its motion): corrections become turning and
     speeding up, the same in every direction. The encoder also gets the agent's own history
     in that frame."""
-    first_seen_frame: str = "heading"
-    """The frame of agents seen in the last history frame only (no motion yet): "heading"
-    (their recorded heading) or "scene" (the scene's axes, which keep a street grid's
-    directions under right-angle turns)."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
@@ -96,7 +92,6 @@ class S2TNetConfig:
             "sublayer": ("sc", "fc"),
             "features": ("all", "coordinates"),
             "decoder_training": ("detached", "unrolled"),
-            "first_seen_frame": ("heading", "scene"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -606,9 +601,6 @@ class S2TNet(nn.Module):
         cv = velocity[index]  # (M, 2)
         if self.config.agent_frame:
             axis = agent_frame(cv, history[index][:, -1, HEADING])
-            if self.config.first_seen_frame == "scene":
-                once = history_mask[index].sum(dim=-1) == 1  # (M,)
-                axis = torch.where(once[:, None], axis.new_tensor([1.0, 0.0]), axis)
         else:
             axis = torch.zeros_like(cv)
             axis[:, 0] = 1.0
