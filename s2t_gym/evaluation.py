@@ -21,7 +21,7 @@ from s2t_gym.envs.config import PredictionConfig, check_int
 from s2t_gym.envs.highway import HighwaySource
 from s2t_gym.envs.prediction import PredictionEnv
 from s2t_gym.envs.source import EpisodeTooShort
-from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.metrics import CATEGORY_TYPES, DisplacementMetrics
 from s2t_gym.predictors.base import Predictor, make_predictor
 
 logger = logging.getLogger(__name__)
@@ -126,7 +126,13 @@ def evaluate(
     finally:
         if owned:
             env.close()
-    missing = [name for name, count in metrics.ade_count.items() if count == 0]
+    # Only categories the source can produce: highway traffic never holds a pedestrian.
+    possible = set(base.source.categories)
+    missing = [
+        name
+        for name, count in metrics.ade_count.items()
+        if count == 0 and possible.intersection(CATEGORY_TYPES[name])
+    ]
     if missing:
         logger.warning(
             "no scored pairs of categories %s in %d windows of source %r: their ADE/FDE, WSADE "

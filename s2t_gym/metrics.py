@@ -24,6 +24,8 @@ import numpy as np
 
 METRIC_CATEGORIES = ("v", "p", "b")
 CATEGORY_WEIGHTS = {"v": 0.20, "p": 0.58, "b": 0.22}
+CATEGORY_TYPES = {"v": (1, 2), "p": (3,), "b": (4,)}
+"""The ApolloScape object types each metric category scores (5, others, is never scored)."""
 MISSING_PREDICTION_ERROR = 100.0
 TABLE_COLUMNS = ("WSADE", "ADEv", "ADEp", "ADEb", "WSFDE", "FDEv", "FDEp", "FDEb")
 
@@ -85,7 +87,7 @@ class DisplacementMetrics:
             raise ValueError("prediction: non-finite values at scored positions")
 
         batch = DisplacementMetrics()
-        for name, types in (("v", (1, 2)), ("p", (3,)), ("b", (4,))):
+        for name, types in CATEGORY_TYPES.items():
             pairs = scored & np.isin(future_category, types)
             final = pairs[:, :, -1]
             batch.ade_sum[name] = float(error[pairs].sum())

@@ -110,10 +110,13 @@ def test_rgb_array_frame_is_not_blank() -> None:
     assert frame.std() > 5 and len(np.unique(frame.reshape(-1, 3), axis=0)) > 10
 
 
-def test_evaluate_on_highway_reports_vehicles_only() -> None:
-    result = evaluate(
-        "cv", source="highway", episodes=2, seed=0, progress=False, max_frames=16
-    ).result()
+def test_evaluate_on_highway_reports_vehicles_only(caplog) -> None:
+    with caplog.at_level("WARNING", logger="s2t_gym.evaluation"):
+        result = evaluate(
+            "cv", source="highway", episodes=2, seed=0, progress=False, max_frames=16
+        ).result()
+    # Simulated traffic has no pedestrian or cyclist to miss, so no warning about them.
+    assert "no scored pairs" not in caplog.text
     assert result["count_ADEv"] > 0 and result["count_ADEp"] == 0
     assert np.isfinite(result["ADEv"]) and np.isnan(result["ADEp"])
     assert result["windows"] == 2 * 5
