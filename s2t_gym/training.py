@@ -396,12 +396,13 @@ def train(
     d_model = int(getattr(model_config, "d_model", 32))
     if resume and state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=True)
-        # Fields added to TrainConfig after a run started take their defaults there.
+        # Fields added to either config after a run started take their defaults there.
         saved = {**dataclasses.asdict(TrainConfig()), **state["train_config"]}
         # A run may be lengthened, or its final decay changed, where the steps already taken
         # keep their rates: it then goes on as a run started with the new settings would.
         changed = _differences(saved, dataclasses.asdict(config), ("steps", "decay_steps"))
-        changed += _differences(state["config"], dataclasses.asdict(model_config), ())
+        saved_model = {**dataclasses.asdict(cls.config_class()), **state["config"]}
+        changed += _differences(saved_model, dataclasses.asdict(model_config), ())
         before = TrainConfig(**{f.name: saved[f.name] for f in dataclasses.fields(TrainConfig)})
         if any(
             noam_rate(s, before, d_model) != noam_rate(s, config, d_model)

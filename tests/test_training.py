@@ -368,6 +368,18 @@ def test_resume_refuses_changed_settings(tmp_path, windows):
         )
 
 
+def test_resume_from_a_state_older_than_a_config_field(tmp_path, windows):
+    """A run saved before a config field existed resumes with that field at its default."""
+    out = tmp_path / "m.pt"
+    train("s2tnet", windows, None, out, TrainConfig(steps=2, **FAST), SMALL, progress=False)
+    state = torch.load(f"{out}.state.pt", weights_only=True)
+    del state["config"]["decoder_training"], state["train_config"]["agent_dropout"]
+    torch.save(state, f"{out}.state.pt")
+    config = TrainConfig(steps=4, **FAST)
+    resumed = train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
+    assert resumed["step"] == 4
+
+
 def test_only_learned_predictors_train(windows, tmp_path):
     with pytest.raises(ValueError, match="not a learned predictor"):
         train("cv", windows, None, tmp_path / "m.pt")
