@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from s2t_gym.data.apolloscape import load_windows, select_files
-from s2t_gym.data.scenes import HEADING, HISTORY_STEPS, SceneBatch
+from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import learned, make_predictor, registered_predictors
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
@@ -77,9 +77,8 @@ def test_untrained_model_is_constant_velocity(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
 
 
-@pytest.mark.parametrize("changes", [{}, {"relative_geometry": True}], ids=["paper", "geometry"])
-def test_padded_slots_never_change_real_agents(scenes, changes):
-    model = random_model(**changes)
+def test_padded_slots_never_change_real_agents(scenes):
+    model = random_model()
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -95,9 +94,8 @@ def test_padded_slots_never_change_real_agents(scenes, changes):
     torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("changes", [{}, {"relative_geometry": True}], ids=["paper", "geometry"])
-def test_unobserved_frames_are_ignored(scenes, changes):
-    model = random_model(**changes)
+def test_unobserved_frames_are_ignored(scenes):
+    model = random_model()
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -106,9 +104,8 @@ def test_unobserved_frames_are_ignored(scenes, changes):
     assert torch.equal(perturbed, reference)
 
 
-@pytest.mark.parametrize("changes", [{}, {"relative_geometry": True}], ids=["paper", "geometry"])
-def test_permuting_agent_slots_permutes_outputs(scenes, changes):
-    model = random_model(**changes)
+def test_permuting_agent_slots_permutes_outputs(scenes):
+    model = random_model()
     history, mask, category = inputs(scenes)
     order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -225,33 +222,6 @@ def test_neighbour_radius_cuts_far_agents_off(scenes):
         others = torch.ones(scenes.num_agents, dtype=torch.bool)
         others[far] = False
         assert torch.equal(out[0, others], reference[0, others]) != influences
-
-
-def test_geometry_bias_turns_with_the_scene_and_sees_distance(scenes):
-    """The bias reads where agents are relative to each other, not the scene's axes."""
-    model = random_model(relative_geometry=True)
-    history, mask, _ = inputs(scenes)
-    angle = torch.tensor(0.7)
-    turned = history.clone()
-    c, s = torch.cos(angle), torch.sin(angle)
-    x, y = history[..., 0], history[..., 1]
-    turned[..., 0], turned[..., 1] = c * x - s * y, s * x + c * y
-    turned[..., HEADING] = history[..., HEADING] + angle
-    turned = turned * mask[..., None]
-    real = torch.from_numpy(scenes.agent_mask)  # padding has no frame of its own to turn
-    with torch.no_grad():
-        bias = model.geometry_bias(history, mask)
-        rows = model.geometry_bias(turned, mask).permute(0, 3, 1, 2, 4)[real]
-        torch.testing.assert_close(rows, bias.permute(0, 3, 1, 2, 4)[real], atol=1e-4, rtol=0)
-        moved = history.clone()
-        moved[0, 1, :, :2] += 30.0  # one agent moved away from the others
-        changed = model.geometry_bias(moved, mask)
-    assert bias.shape == (scenes.batch_size, HISTORY_STEPS, 4, scenes.num_agents, scenes.num_agents)
-    others = [j for j in range(scenes.num_agents) if j != 1]
-    assert not torch.allclose(changed[0, :, :, 1], bias[0, :, :, 1])  # its view of the others
-    torch.testing.assert_close(
-        changed[0][..., others, :][..., others], bias[0][..., others, :][..., others]
-    )
 
 
 def test_config_rejects_bad_values():

@@ -72,10 +72,6 @@ class S2TNetConfig:
     """(Table 2, HF) "all" features or "coordinates" only."""
     neighbour_radius: float = 0.0
     """(Table 2, LM) 0: attend to the whole scene; r > 0: only to agents within r metres."""
-    relative_geometry: bool = False
-    """Spatial attention gets a per-head bias learned from where the key agent is in the
-    query agent's frame (ahead, to the left, how far): dot products of absolute positions
-    cannot tell a near neighbour from a far one."""
     position_scale: float = 20.0
     velocity_scale: float = 2.0
     residual_to_cv: bool = True
@@ -283,11 +279,10 @@ class SpatialSelfAttention(nn.Module):
         self.attention = MultiHeadAttention(config)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, N, T, C), additive mask (B, T, N, N) or per head (B, T, H, N, N) (query, key)
-        -> (B, N, T, C)."""
+        """(B, N, T, C), additive mask (B, T, N, N) (query, key) -> (B, N, T, C)."""
         b, n, t, c = x.shape
         frames = x.transpose(1, 2).reshape(b * t, n, c)  # (B*T, N, C)
-        y = self.attention(frames, mask=mask.reshape(b * t, -1, n, n))
+        y = self.attention(frames, mask=mask.reshape(b * t, 1, n, n))
         return y.reshape(b, t, n, c).transpose(1, 2)  # (B, N, T, C)
 
 
@@ -367,7 +362,7 @@ class SpatioTemporalEncoderLayer(nn.Module):
         self.dropout = nn.Dropout(config.dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, N, T, C), additive spatial mask (B, T, [H,] N, N) -> (B, N, T, C)."""
+        """(B, N, T, C), additive spatial mask (B, T, N, N) -> (B, N, T, C)."""
         if self.spatial is not None:
             x = self.norm_spatial(x + self.dropout(self.spatial(x, mask)))
         if self.temporal is not None:
@@ -486,11 +481,6 @@ class S2TNet(nn.Module):
         )
         self.generator = TrajectoryGenerator(config)
         self.dropout = nn.Dropout(config.dropout)
-        self.geometry = (
-            nn.Sequential(nn.Linear(4, 16), nn.ReLU(), nn.Linear(16, config.heads))
-            if config.relative_geometry
-            else None
-        )
 
     def spatial_mask(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
         """(B, T, N, N) bool: query i may attend key j (j observed, near enough; or j == i)."""
@@ -503,30 +493,6 @@ class S2TNet(nn.Module):
             near = torch.cdist(xy, xy) <= self.config.neighbour_radius  # (B, T, N, N)
             mask = mask & (near | itself)
         return mask
-
-    def geometry_bias(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
-        """(B, T, H, N, N) attention bias of query i for key j from j's place in i's frame."""
-        _, velocity, _ = constant_velocity(history, history_mask)  # (B, N, 2)
-        frames = torch.arange(HISTORY_STEPS, device=history.device)
-        last = torch.where(history_mask, frames, -1).amax(dim=2)  # (B, N); -1: never seen
-        heading = torch.gather(history[..., HEADING], 2, last.clamp(min=0)[..., None])[..., 0]
-        heading = torch.where(last >= 0, heading, 0.0)  # (B, N)
-        b, n = velocity.shape[:2]
-        axis = agent_frame(velocity.reshape(-1, 2), heading.reshape(-1))  # (B*N, 2)
-        xy = history[..., :2] * history_mask[..., None]  # (B, N, T, 2), unobserved at 0
-        offset = xy[:, None] - xy[:, :, None]  # (B, N, N, T, 2): key j minus query i
-        local = to_agent(offset.reshape(b * n, n * HISTORY_STEPS, 2), axis)
-        local = local.reshape(b, n, n, HISTORY_STEPS, 2).permute(0, 3, 1, 2, 4)  # (B, T, N, N, 2)
-        distance = local.norm(dim=-1, keepdim=True)
-        pair = torch.cat(
-            [
-                (local / 10.0).clamp(-10, 10),
-                (distance / 10.0).clamp(max=10),
-                (-distance / 5.0).exp(),
-            ],
-            dim=-1,
-        )  # (B, T, N, N, 4)
-        return self.geometry(pair).permute(0, 1, 4, 2, 3)  # (B, T, H, N, N)
 
     def encode(
         self,
@@ -545,8 +511,6 @@ class S2TNet(nn.Module):
             mask = torch.zeros(mask.shape, dtype=x.dtype, device=x.device).masked_fill(
                 ~mask, -math.inf
             )  # (B, T, N, N)
-            if self.geometry is not None:
-                mask = mask[:, :, None] + self.geometry_bias(history, history_mask)  # (B,T,H,N,N)
             for layer in self.spatio_temporal:
                 x = layer(x, mask)
         memory = x[index]  # (M, T, C)
