@@ -39,6 +39,7 @@ _HELP = {
     "directions); 0: any angle",
     "rotation_jitter": "degrees: with --rotation-step, a further random turn within +-this",
     "agent_dropout": "share of agents removed from each training scene at random",
+    "backwards": "also train on every file played backwards in time and mirrored",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",
@@ -168,10 +169,17 @@ def run_train(args: argparse.Namespace) -> int:
         train_paths = [p for p in train_files(args.data_dir) if p.name not in held]
     else:
         train_paths = select_files(args.data_dir, args.train_files)
-    logger.info("training on %d files, validating on %d", len(train_paths), len(val_paths))
+    train_windows = load_windows(train_paths, backwards=config.backwards)
+    logger.info(
+        "training on %d files (%d windows%s), validating on %d",
+        len(train_paths),
+        len(train_windows),
+        ", half of them played backwards" if config.backwards else "",
+        len(val_paths),
+    )
     summary = train(
         args.predictor,
-        load_windows(train_paths),
+        train_windows,
         load_windows(val_paths) if val_paths else None,
         args.out,
         config,

@@ -71,6 +71,8 @@ class TrainConfig:
     agent_dropout: float = 0.0
     """Share of the agents removed from each training scene at random, so the model sees
     each agent among changing neighbours; 0: none (and nothing drawn)."""
+    backwards: bool = False
+    """Train on every file played backwards and mirrored too (``played_backwards``)."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"

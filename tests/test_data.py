@@ -10,9 +10,11 @@ import pytest
 from s2t_gym.data import (
     DataFormatError,
     SceneBatch,
+    Sequence,
     load_windows,
     make_test_windows,
     make_windows,
+    played_backwards,
     read_sequence,
     resolve_data_dir,
     select_files,
@@ -128,6 +130,40 @@ def test_offset_centres_the_last_history_frame(data_dir: Path) -> None:
     last_xy = batch.history[:, :, -1, :2].astype(np.float64)
     centre = (last_xy * considered[..., None]).sum(axis=1) / considered.sum(axis=1)[:, None]
     np.testing.assert_allclose(centre, 0.0, atol=1e-3)
+
+
+@pytest.mark.parametrize("name", SAMPLE_FILES)
+def test_played_backwards_keeps_turns_and_traffic_side(data_dir: Path, name: str) -> None:
+    sequence = read_sequence(data_dir / "prediction_train" / name)
+    backwards = played_backwards(sequence)
+    first, last = sequence.frame_id.min(), sequence.frame_id.max()
+    np.testing.assert_array_equal(backwards.frame_id, first + last - sequence.frame_id)
+    np.testing.assert_array_equal(backwards.heading, -sequence.heading)
+
+    def tracks(s: Sequence) -> dict[int, np.ndarray]:
+        """Each agent's positions in the order its sequence plays them."""
+        order = np.lexsort((s.frame_id, s.object_id))
+        split = np.flatnonzero(np.diff(s.object_id[order])) + 1
+        return {int(s.object_id[i[0]]): s.position[i] for i in np.split(order, split)}
+
+    def turns(path: np.ndarray) -> np.ndarray:
+        """+1 where an agent turns left between two steps, -1 right."""
+        step = np.diff(path, axis=0)
+        return np.sign(step[:-1, 0] * step[1:, 1] - step[:-1, 1] * step[1:, 0])
+
+    forwards, played = tracks(sequence), tracks(backwards)
+    assert forwards.keys() == played.keys()
+    forward_turns, backward_turns = [], []
+    for agent, path in forwards.items():
+        np.testing.assert_array_equal(played[agent][::-1], path * [-1.0, 1.0])
+        forward_turns.append(turns(path))
+        backward_turns.append(turns(played[agent])[::-1])
+    # Reversal alone would make every left turn a right one; the mirror turns it back.
+    forward_turns = np.concatenate(forward_turns)
+    assert (forward_turns > 0).sum() > 10 and (forward_turns < 0).sum() > 10
+    np.testing.assert_array_equal(np.concatenate(backward_turns), forward_turns)
+    both = load_windows([data_dir / "prediction_train" / name], backwards=True)
+    assert len(both) == 2 * len(make_windows(sequence))
 
 
 def test_official_test_file(data_dir: Path) -> None:

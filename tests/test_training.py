@@ -466,6 +466,21 @@ def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys
     )
 
 
+def test_cli_trains_on_the_files_played_backwards_too(tmp_path, data_dir, caplog):
+    name = "result_9048_3_frame.txt"
+    args = ["train", "--predictor", "s2tnet", "--data-dir", str(data_dir), "--val-files", "none"]
+    args += ["--train-files", name, "--steps", "1", "--batch-size", "8", "--threads", "1"]
+    args += ["--set", "spatio_temporal_layers=1", "temporal_encoder_layers=1", "decoder_layers=1"]
+    forwards = len(load_windows(select_files(data_dir, [name])))
+    for flag, windows in (("--no-backwards", forwards), ("--backwards", 2 * forwards)):
+        caplog.clear()
+        with caplog.at_level("INFO"):
+            assert main([*args, flag, "--out", str(tmp_path / f"{flag}.pt")]) == 0
+        assert f"training on 1 files ({windows} windows" in caplog.text
+        saved = torch.load(tmp_path / f"{flag}.pt", weights_only=True)
+        assert saved["train_config"]["backwards"] == (flag == "--backwards")
+
+
 def test_vehicles_only_validation_still_selects_checkpoints(tmp_path, windows, held_out):
     # Simulated highway traffic has vehicles only: WSADE is NaN there, selection must not be.
     vehicles = held_out[np.arange(held_out.batch_size)]

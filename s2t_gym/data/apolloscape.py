@@ -361,8 +361,36 @@ def make_test_windows(sequence: Sequence) -> SceneBatch:
     return _gather(sequence, np.concatenate([history, future], axis=1), int(frames[0]))
 
 
-def load_windows(files: Iterable[str | os.PathLike[str]], stride: int = 1) -> SceneBatch:
-    """Read, validate and window several sequence files into one batch."""
-    batches = [make_windows(read_sequence(f), stride) for f in files]
+def played_backwards(sequence: Sequence) -> Sequence:
+    """The sequence run backwards in time and mirrored (x -> -x): more plausible traffic.
+
+    Backwards alone would put right-hand traffic on the left of its road; the mirror puts it
+    back on the right, and a right turn stays a right turn. Headings follow both: theta ->
+    pi - theta (mirror), + pi (motion reversed) = -theta.
+    """
+    frames = sequence.frame_id.max() + sequence.frame_id.min() - sequence.frame_id
+    return Sequence(
+        name=sequence.name,
+        frame_id=frames,
+        object_id=sequence.object_id,
+        object_type=sequence.object_type,
+        position=sequence.position * np.array([-1.0, 1.0]),
+        length=sequence.length,
+        width=sequence.width,
+        heading=-sequence.heading,
+    )
+
+
+def load_windows(
+    files: Iterable[str | os.PathLike[str]], stride: int = 1, backwards: bool = False
+) -> SceneBatch:
+    """Read, validate and window several sequence files into one batch.
+
+    ``backwards``: also every window of each file ``played_backwards`` (twice the windows).
+    """
+    sequences = [read_sequence(f) for f in files]
+    if backwards:
+        sequences += [played_backwards(s) for s in sequences]
+    batches = [make_windows(s, stride) for s in sequences]
     batches = [b for b in batches if b.batch_size] or [SceneBatch.empty()]
     return SceneBatch.concatenate(batches)
