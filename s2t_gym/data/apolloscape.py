@@ -362,7 +362,7 @@ def make_test_windows(sequence: Sequence) -> SceneBatch:
 
 
 def played_backwards(sequence: Sequence) -> Sequence:
-    """The sequence run backwards in time and mirrored (x -> -x): more plausible traffic.
+    """The sequence run backwards in time and mirrored (x -> -x): new traffic for training.
 
     Backwards alone would put right-hand traffic on the left of its road; the mirror puts it
     back on the right, and a right turn stays a right turn. Headings follow both: theta ->
