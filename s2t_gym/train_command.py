@@ -55,6 +55,7 @@ _HELP = {
     "weight_decay": "decoupled weight decay of every weight (AdamW; 0: plain Adam)",
     "val_every": "steps between validations",
     "val_rotations": "test-time rotations averaged in validation",
+    "test_rotations": "test-time rotations the saved predictor averages (0: its default)",
     "checkpoint_every": "steps between resumable checkpoints",
     "seed": "seed of every random choice",
 }
@@ -120,7 +121,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
             )
         else:
             kind = {"int": positive_int, "float": finite_float}.get(str(field.type), str)
-            if field.name in ("decay_steps", "seed", "ema_start"):
+            if field.name in ("decay_steps", "seed", "ema_start", "test_rotations"):
                 kind = nonnegative_int
             parser.add_argument(
                 flag,

@@ -97,6 +97,8 @@ class TrainConfig:
     """Decoupled weight decay (AdamW) on every weight; 0: plain Adam."""
     val_every: int = 250
     val_rotations: int = 1
+    test_rotations: int = 0
+    """Test-time rotations the saved predictor averages; 0: the predictor's default."""
     checkpoint_every: int = 50
     seed: int = 0
 
@@ -150,6 +152,11 @@ class TrainConfig:
         if not self.weight_decay >= 0.0:
             raise ValueError(
                 f"TrainConfig.weight_decay: expected a decay >= 0, got {self.weight_decay}"
+            )
+        if self.test_rotations < 0:
+            raise ValueError(
+                f"TrainConfig.test_rotations: expected 0 (the predictor's default) or more, got "
+                f"{self.test_rotations}"
             )
         if self.ema_start < 0:
             raise ValueError(f"TrainConfig.ema_start: expected a step >= 0, got {self.ema_start}")
@@ -466,9 +473,12 @@ def train(
         ):
             if scores is not None:
                 summary["best"], summary["best_step"] = scores, step
-            cls(model_config, copy.deepcopy(final), train_files=train_files).save(
-                out, train_config=dataclasses.asdict(config), step=step, scores=scores
-            )
+            cls(
+                model_config,
+                copy.deepcopy(final),
+                config.test_rotations or None,
+                train_files=train_files,
+            ).save(out, train_config=dataclasses.asdict(config), step=step, scores=scores)
 
     loss_value = float("nan")
     while step < config.steps:

@@ -252,6 +252,7 @@ def test_training_lowers_the_loss_and_writes_loadable_checkpoints(tmp_path, wind
     predictor = make_predictor("s2tnet", str(tmp_path / "m.pt"))
     assert predictor.config == SMALL
     assert predictor.train_files == ["result_9048_3_frame.txt"]
+    assert predictor.test_rotations == predictor.default_test_rotations
     state = torch.load(tmp_path / "m.pt.state.pt", weights_only=True)
     assert state["step"] == 40 and state["optimizer"]["state"]
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "logs"))
@@ -443,11 +444,14 @@ def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys
             "temporal_encoder_layers=1",
             "decoder_layers=1",
             "--no-rotate",
+            "--test-rotations",
+            "2",
         ]
     )
     assert code == 0
     assert "best WSADE" in capsys.readouterr().out
-    assert make_predictor("s2tnet", str(out)).config == SMALL
+    trained = make_predictor("s2tnet", str(out))
+    assert trained.config == SMALL and trained.test_rotations == 2
     assert (
         main(
             [
