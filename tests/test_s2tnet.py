@@ -14,7 +14,7 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import learned, make_predictor, registered_predictors
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
-from s2t_gym.predictors.frames import agent_frame, to_agent
+from s2t_gym.predictors.frames import agent_frame, heading_offset, to_agent
 from s2t_gym.predictors.s2tnet import (
     MultiHeadAttention,
     S2TNet,
@@ -77,8 +77,9 @@ def test_untrained_model_is_constant_velocity(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
 
 
-def test_padded_slots_never_change_real_agents(scenes):
-    model = random_model()
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_padded_slots_never_change_real_agents(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -94,8 +95,9 @@ def test_padded_slots_never_change_real_agents(scenes):
     torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
 
 
-def test_unobserved_frames_are_ignored(scenes):
-    model = random_model()
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_unobserved_frames_are_ignored(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -104,14 +106,66 @@ def test_unobserved_frames_are_ignored(scenes):
     assert torch.equal(perturbed, reference)
 
 
-def test_permuting_agent_slots_permutes_outputs(scenes):
-    model = random_model()
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_permuting_agent_slots_permutes_outputs(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         reference = model(history, mask, category)
         permuted = model(history[:, order], mask[:, order], category[:, order])
     torch.testing.assert_close(permuted, reference[:, order], atol=1e-4, rtol=0)
+
+
+def _turned(batch: SceneBatch, angle: float) -> tuple[torch.Tensor, ...]:
+    """Positions, headings and mask of ``batch``, positions turned by ``angle``."""
+    history, mask, _ = inputs(batch)
+    c, s = math.cos(angle), math.sin(angle)
+    xy = history[..., :2] @ torch.tensor([[c, s], [-s, c]])
+    return xy, history[..., HEADING] + angle, mask
+
+
+def test_heading_offset_recovers_the_turn_of_a_heading_frame(scenes):
+    # Real positions of the agents seen in every frame; headings replaced by each one's
+    # direction of motion, turned by 0.7.
+    xy, _, mask = _turned(scenes, 0.0)
+    mask = mask & mask.all(dim=2, keepdim=True)
+    moved = xy[:, :, -1] - xy[:, :, 0]
+    heading = (torch.atan2(moved[..., 1], moved[..., 0]) - 0.7)[:, :, None].expand_as(mask)
+    offset = heading_offset(xy, heading, mask)
+    moving = (mask[:, :, 0] & (moved.norm(dim=-1) > 2.0)).any(dim=1)
+    assert moving.sum() >= 4
+    torch.testing.assert_close(offset[moving], torch.full_like(offset[moving], 0.7))
+    # No agent moved: no offset, rather than a guess.
+    still = xy[:, :, :1].expand_as(xy).contiguous()
+    assert torch.equal(heading_offset(still, heading, mask), torch.zeros(len(offset)))
+
+
+def test_heading_offset_turns_with_the_scene(scenes):
+    offset = heading_offset(*_turned(scenes, 0.0))
+    turned = heading_offset(*_turned(scenes, 1.1))
+    difference = (turned - offset + math.pi) % (2 * math.pi) - math.pi
+    torch.testing.assert_close(difference, torch.zeros_like(difference), atol=1e-4, rtol=0)
+
+
+def test_turned_headings_point_where_agents_go(data_dir):
+    # The offset comes from the history; the check is on the future, which it never saw.
+    windows = load_windows(select_files(data_dir, ["result_9048_1_frame.txt"]))
+    history, mask, _ = inputs(windows)
+    offset = heading_offset(history[..., :2], history[..., HEADING], mask)
+    ahead = torch.from_numpy(windows.future[:, :, -1]) - history[:, :, -1, :2]
+    goes = mask[:, :, -1] & torch.from_numpy(windows.future_mask[:, :, -1])
+    goes &= ahead.norm(dim=-1) > 3.0
+    direction = torch.atan2(ahead[..., 1], ahead[..., 0])[goes]
+
+    def within_20_degrees(heading: torch.Tensor) -> float:
+        error = (direction - heading + math.pi) % (2 * math.pi) - math.pi
+        return float((error.abs() < math.radians(20)).float().mean())
+
+    raw = history[:, :, -1, HEADING]
+    assert goes.sum() > 100
+    assert within_20_degrees(raw[goes]) < 0.1
+    assert within_20_degrees((raw + offset[:, None])[goes]) > 0.6
 
 
 def _encoded(model: S2TNet, scenes: SceneBatch):

@@ -8,6 +8,10 @@ float64 so that predictions map back to global coordinates exactly.
 
 History features, in this order (see ``FEATURES``): x, y (m, centred), length, width (m),
 heading (rad), category (1 small vehicle, 2 big vehicle, 3 pedestrian, 4 cyclist, 5 others).
+ApolloScape's headings are not in the positions' frame: within one scene they are all turned
+from the agents' directions of motion by one shared angle, which changes from scene to scene
+(``s2t_gym.predictors.frames.heading_offset`` estimates it). highway-env's are in the
+positions' frame.
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     |--------------|-----------|---------|---------------------------|---------------------------|
     | history      | (N, 6, 6) | float32 | x, y (m, centred),        | x, y in [-L, L];          |
     |              |           |         | length, width (m),        | length, width [0, 100];   |
-    |              |           |         | heading (rad, global),    | heading [-2 pi, 2 pi];    |
+    |              |           |         | heading (rad, see below), | heading [-2 pi, 2 pi];    |
     |              |           |         | category                  | category [0, 5]           |
     | history_mask | (N, 6)    | int8    | 1 = observed at the frame | MultiBinary               |
     | category     | (N,)      | int64   | category at last observed | MultiDiscrete: 0 padding, |
@@ -60,7 +60,9 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     |              |           |         |                           | 3 pedestrian, 4 cyclist,  |
     |              |           |         |                           | 5 others                  |
 
-    History frames are oldest first; unobserved frames are zeros.
+    History frames are oldest first; unobserved frames are zeros. Headings are the source's:
+    ApolloScape's are turned from the positions' frame by an angle shared within a scene
+    (see ``s2t_gym.data.scenes``).
 
     ## Action Space
 

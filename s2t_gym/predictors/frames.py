@@ -1,4 +1,4 @@
-"""Each agent's own frame: x along its motion, y to its left.
+"""Each agent's own frame: x along its motion, y to its left; and the frame of headings.
 
 Predicting in this frame makes one learned rule ("slow down a little", "keep turning") hold
 in every direction. M agents; vectors carry their x, y in the last axis.
@@ -7,6 +7,8 @@ in every direction. M agents; vectors carry their x, y in the last axis.
 from __future__ import annotations
 
 import torch
+
+from s2t_gym.data.scenes import HEADING
 
 
 def agent_frame(cv: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
@@ -26,3 +28,46 @@ def to_scene(v: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
     """Agent-frame vectors (M, ..., 2) back in the scene frame; inverse of ``to_agent``."""
     ux, uy = (axis[:, 0], axis[:, 1]) if v.dim() == 2 else (axis[:, None, 0], axis[:, None, 1])
     return torch.stack([v[..., 0] * ux - v[..., 1] * uy, v[..., 0] * uy + v[..., 1] * ux], -1)
+
+
+def heading_offset(
+    history_xy: torch.Tensor,
+    history_heading: torch.Tensor,
+    history_mask: torch.Tensor,
+    min_distance: float = 2.0,
+) -> torch.Tensor:
+    """(B,) angle from the headings of each scene to its agents' directions of motion.
+
+    ApolloScape's headings live in a frame turned against the positions' by an angle that
+    changes from scene to scene but is shared by every agent of a scene (to a degree or so).
+    This estimates it as the circular mean of (direction of motion - heading) over the agents
+    that moved more than ``min_distance`` metres between their first and last observed frame,
+    weighted by that distance; 0 where none did. Adding it to a heading makes the heading say
+    where the agent goes, which matters most for agents seen in one frame only.
+
+    Args: (B, N, T, 2) positions, (B, N, T) headings, (B, N, T) bool observed.
+    """
+    frames = torch.arange(history_mask.shape[2], device=history_mask.device)
+    first = (
+        torch.where(history_mask, frames, frames.numel()).amin(dim=2).clamp(max=frames.numel() - 1)
+    )
+    last = torch.where(history_mask, frames, -1).amax(dim=2).clamp(min=0)  # (B, N)
+    first_xy = torch.gather(history_xy, 2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    last_xy = torch.gather(history_xy, 2, last[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    heading = torch.gather(history_heading, 2, last[..., None])[:, :, 0]  # (B, N)
+    moved = last_xy - first_xy  # (B, N, 2)
+    far = (moved.norm(dim=-1) > min_distance) & (last > first)
+    # The move in each agent's heading frame; its length weights the mean of directions.
+    facing = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+    along = (moved * facing).sum(-1)
+    left = moved[..., 1] * facing[..., 0] - moved[..., 0] * facing[..., 1]
+    total = torch.stack([(along * far).sum(1), (left * far).sum(1)], dim=-1)  # (B, 2)
+    return torch.atan2(total[:, 1], total[:, 0])
+
+
+def turn_headings(history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
+    """(B, N, T, F) history with each scene's headings turned by its ``heading_offset``."""
+    heading = history[..., HEADING]  # (B, N, T)
+    offset = heading_offset(history[..., :2], heading, history_mask)  # (B,)
+    turned = (heading + offset[:, None, None])[..., None]
+    return torch.cat([history[..., :HEADING], turned, history[..., HEADING + 1 :]], dim=-1)

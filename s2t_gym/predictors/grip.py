@@ -7,7 +7,7 @@ Scene -> per-frame displacement features -> input normalisation -> 3 graph-convo
 a temporal convolution, residual) -> per agent, GRU encoder and autoregressive GRU decoders
 (the mean of three) -> 6 future displacements, summed onto the last observed position.
 
-``GripConfig()`` is the published recipe. Four switches change what it does poorly, or
+``GripConfig()`` is the published recipe. Five switches change what it does poorly, or
 not at all:
 
 * ``published=False``: all inputs, heading as (cos, sin) so that a rotated scene gives
@@ -21,7 +21,10 @@ not at all:
 * ``agent_frame=True``: the decoders work in each agent's own frame (x along its constant
   velocity, its heading when slow), and their encoder GRU also reads the agent's own history
   displacements in that frame, so a learned change of velocity ("slow down", "keep turning")
-  is the same in every direction.
+  is the same in every direction;
+* ``heading_offset=True``: each scene's headings are first turned by the angle from them to
+  its agents' directions of motion (ApolloScape's are turned by an angle per scene;
+  ``frames.heading_offset``), so that a heading says where an agent goes.
 
 On the held-out files (benchmarks/RESULTS.md), the constant-velocity start alone lowers
 WSADE from 0.966 to 0.907 x constant velocity's, in every category; pedestrians, whose last
@@ -64,7 +67,7 @@ from s2t_gym.data.scenes import (
     NUM_FEATURES,
     WIDTH,
 )
-from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene
+from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene, turn_headings
 from s2t_gym.predictors.learned import LearnedPredictor
 
 
@@ -80,6 +83,9 @@ class GripConfig:
     """Decode from the mean history velocity with zero output layers (untrained = CV)."""
     agent_frame: bool = False
     """Decode in each agent's own frame, reading its own history displacements in it."""
+    heading_offset: bool = False
+    """Turn each scene's headings by ``frames.heading_offset`` so that they say where agents
+    go (ApolloScape's are turned by an angle per scene)."""
     channels: int = 64
     num_blocks: int = 3
     temporal_kernel: int = 5
@@ -384,6 +390,8 @@ class Grip(nn.Module):
                 "compact the batch or raise GripConfig.max_agents"
             )
         history_mask = history_mask.bool()
+        if self.config.heading_offset:
+            history = turn_headings(history, history_mask)
         real = history_mask.any(dim=2)  # (B, N)
         present = history_mask[:, :, -1]  # (B, N)
         mask = real[:, :, None, None].to(history.dtype)  # (B, N, 1, 1)

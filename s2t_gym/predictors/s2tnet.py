@@ -18,6 +18,9 @@ Departures from the public implementation, each for a reason:
   proportional to its speed, so one learned rule ("slow down a little", "keep turning")
   holds in every direction and at every speed; the encoder also gets the agent's own
   history in that frame (``agent_frame``, ``speed_relative``);
+* ApolloScape's headings are turned from the positions' frame by an angle per scene; with
+  ``heading_offset`` the model first turns them back (``frames.heading_offset``, estimated
+  from the agents that moved), so that an agent seen in one frame only has a direction;
 * the encoder runs once; decoding is causal in training and inference alike. Inference
   decodes one position at a time from per-layer caches; training feeds the decoder its own
   detached rollout (teacher forcing learns to copy the previous true step and drifts at
@@ -41,7 +44,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, LENGTH, WIDTH
-from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene
+from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene, turn_headings
 from s2t_gym.predictors.learned import LearnedPredictor
 
 NUM_CATEGORIES = 5
@@ -82,6 +85,10 @@ class S2TNetConfig:
     """Decode in each agent's own frame (x along its motion): corrections become turning and
     speeding up, the same in every direction. The encoder also gets the agent's own history
     in that frame."""
+    heading_offset: bool = False
+    """Turn each scene's headings by ``frames.heading_offset``, the angle from its headings
+    to its agents' directions of motion, so that a heading says where an agent goes (for one
+    seen in a single frame, the only clue)."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
@@ -594,6 +601,8 @@ class S2TNet(nn.Module):
                 f"{tuple(history_mask.shape)}"
             )
         history_mask = history_mask.bool()
+        if self.config.heading_offset:
+            history = turn_headings(history, history_mask)
         baseline, velocity, last_xy = constant_velocity(history, history_mask)
         index = history_mask[:, :, -1].nonzero(as_tuple=True)  # agents to predict: (M,), (M,)
         if index[0].numel() == 0:
