@@ -49,9 +49,11 @@ VARIANTS = {
     "all-features": GripConfig(published=False),
     "local-cv-start": GripConfig(published=False, local_graph=True, start_at_cv=True),
     "agent-frame": GripConfig(start_at_cv=True, agent_frame=True),
-    "shipped": GripConfig(published=False, start_at_cv=True, agent_frame=True, hidden=120),
-    "turned-headings": GripConfig(
-        published=False, start_at_cv=True, agent_frame=True, heading_offset=True
+    "without-turned-headings": GripConfig(
+        published=False, start_at_cv=True, agent_frame=True, hidden=120
+    ),
+    "shipped": GripConfig(
+        published=False, start_at_cv=True, agent_frame=True, hidden=120, heading_offset=True
     ),
 }
 

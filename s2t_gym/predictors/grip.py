@@ -38,8 +38,10 @@ loss weighted like the metric (``--category-weights``): 0.875 x; at three times 
 published learning rate (``--lr 3e-3``), 0.859 x over three seeds; with a fifth of each
 training scene's agents removed at random (``--agent-dropout 0.2``: changing neighbours,
 against the overfitting that set in after 1200 steps), 0.848 x over four seeds (0.841 to
-0.853 x). The shipped ApolloScape weights use ``published=False``, ``start_at_cv=True``,
-``agent_frame=True`` and ``hidden=120``, trained with that loss, rate and agent dropout on
+0.853 x); with headings turned back into the positions' frame (``heading_offset=True``,
+most of its gain on agents seen in one frame only), 0.833 x over two seeds. The shipped
+ApolloScape weights use ``published=False``, ``start_at_cv=True``, ``agent_frame=True``,
+``hidden=120`` and ``heading_offset=True``, trained with that loss, rate and agent dropout on
 scenes turned by right angles only (``--rotation-step 90``: the recordings' streets form a
 grid, and a half-turn keeps it), and average the scene and its half-turn.
 
