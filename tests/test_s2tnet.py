@@ -401,6 +401,14 @@ def test_shipped_weights_by_name(tmp_path, monkeypatch):
         make_predictor("s2tnet", "heldout")
 
 
+def test_shipped_weights_are_the_documented_recipe() -> None:
+    """benchmarks/RESULTS.md's S2TNet recipe: the default model, headings turned back."""
+    for name in ("apolloscape", "heldout"):
+        predictor = make_predictor("s2tnet", name)
+        assert predictor.config == S2TNetConfig(heading_offset=True), name
+        assert predictor.test_rotations == 2, name
+
+
 def test_held_out_weights_never_saw_a_held_out_file() -> None:
     """``s2tnet_heldout.pt`` is the held-out run that benchmarks/accuracy.py scores."""
     from s2t_gym.data.splits import VALIDATION_FILES
