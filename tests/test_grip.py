@@ -15,6 +15,7 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity, make_predictor, registered_predictors
+from s2t_gym.predictors.frames import turn_headings
 from s2t_gym.predictors.grip import (
     Grip,
     GripConfig,
@@ -173,6 +174,19 @@ def test_untrained_cv_start_is_constant_velocity(scenes: SceneBatch, agent_frame
     expected = ConstantVelocity().predict(scenes.observation())
     considered = scenes.considered
     np.testing.assert_allclose(future[considered], expected[considered], atol=1e-4)
+
+
+def test_heading_offset_turns_the_headings_the_model_reads(scenes: SceneBatch) -> None:
+    history, mask, category = tensors(scenes)
+    # Not started at CV: its zero output layers would hide every input.
+    config = dataclasses.replace(VARIANTS["shipped"], start_at_cv=False)
+    with torch.no_grad():
+        turning = model(config).eval()(history, mask, category)
+        plain = model(dataclasses.replace(config, heading_offset=False)).eval()  # same weights
+        pre_turned = plain(turn_headings(history, mask), mask, category)
+        raw = plain(history, mask, category)
+    torch.testing.assert_close(turning, pre_turned, atol=1e-6, rtol=0)
+    assert (turning - raw).abs().max() > 1e-3
 
 
 def test_improved_inputs_turn_with_the_scene(scenes: SceneBatch) -> None:

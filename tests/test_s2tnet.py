@@ -14,7 +14,7 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import learned, make_predictor, registered_predictors
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
-from s2t_gym.predictors.frames import agent_frame, heading_offset, to_agent
+from s2t_gym.predictors.frames import agent_frame, heading_offset, to_agent, turn_headings
 from s2t_gym.predictors.s2tnet import (
     MultiHeadAttention,
     S2TNet,
@@ -146,6 +146,17 @@ def test_heading_offset_turns_with_the_scene(scenes):
     turned = heading_offset(*_turned(scenes, 1.1))
     difference = (turned - offset + math.pi) % (2 * math.pi) - math.pi
     torch.testing.assert_close(difference, torch.zeros_like(difference), atol=1e-4, rtol=0)
+
+
+def test_heading_offset_turns_the_headings_the_model_reads(scenes):
+    history, mask, category = inputs(scenes)
+    with torch.no_grad():
+        turning = random_model(heading_offset=True)(history, mask, category)
+        plain = random_model()  # the same weights
+        pre_turned = plain(turn_headings(history, mask), mask, category)
+        raw = plain(history, mask, category)
+    torch.testing.assert_close(turning, pre_turned, atol=1e-6, rtol=0)
+    assert (turning - raw).abs().max() > 1e-3
 
 
 def test_turned_headings_point_where_agents_go(data_dir):

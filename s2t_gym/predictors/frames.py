@@ -30,6 +30,23 @@ def to_scene(v: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
     return torch.stack([v[..., 0] * ux - v[..., 1] * uy, v[..., 0] * uy + v[..., 1] * ux], -1)
 
 
+def first_and_last_observed(
+    history_xy: torch.Tensor, history_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """First and last observed frame (B, N) of each agent and its x, y there (B, N, 2).
+
+    From (B, N, T, 2) positions and (B, N, T) bool observed; a slot never observed gets
+    first = T - 1 and last = 0, so that ``last > first`` marks agents seen in two frames.
+    """
+    steps = history_mask.shape[2]
+    frames = torch.arange(steps, device=history_mask.device)
+    first = torch.where(history_mask, frames, steps).amin(dim=2).clamp(max=steps - 1)
+    last = torch.where(history_mask, frames, -1).amax(dim=2).clamp(min=0)  # (B, N)
+    first_xy = torch.gather(history_xy, 2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    last_xy = torch.gather(history_xy, 2, last[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    return first, last, first_xy, last_xy
+
+
 def heading_offset(
     history_xy: torch.Tensor,
     history_heading: torch.Tensor,
@@ -39,7 +56,7 @@ def heading_offset(
     """(B,) angle from the headings of each scene to its agents' directions of motion.
 
     ApolloScape's headings live in a frame turned against the positions' by an angle that
-    changes from scene to scene but is shared by every agent of a scene (to a degree or so).
+    changes from scene to scene but is shared by every agent of a scene (to a few degrees).
     This estimates it as the circular mean of (direction of motion - heading) over the agents
     that moved more than ``min_distance`` metres between their first and last observed frame,
     weighted by that distance; 0 where none did. Adding it to a heading makes the heading say
@@ -47,21 +64,14 @@ def heading_offset(
 
     Args: (B, N, T, 2) positions, (B, N, T) headings, (B, N, T) bool observed.
     """
-    frames = torch.arange(history_mask.shape[2], device=history_mask.device)
-    first = (
-        torch.where(history_mask, frames, frames.numel()).amin(dim=2).clamp(max=frames.numel() - 1)
-    )
-    last = torch.where(history_mask, frames, -1).amax(dim=2).clamp(min=0)  # (B, N)
-    first_xy = torch.gather(history_xy, 2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
-    last_xy = torch.gather(history_xy, 2, last[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    first, last, first_xy, last_xy = first_and_last_observed(history_xy, history_mask)
     heading = torch.gather(history_heading, 2, last[..., None])[:, :, 0]  # (B, N)
     moved = last_xy - first_xy  # (B, N, 2)
     far = (moved.norm(dim=-1) > min_distance) & (last > first)
     # The move in each agent's heading frame; its length weights the mean of directions.
     facing = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
-    along = (moved * facing).sum(-1)
-    left = moved[..., 1] * facing[..., 0] - moved[..., 0] * facing[..., 1]
-    total = torch.stack([(along * far).sum(1), (left * far).sum(1)], dim=-1)  # (B, 2)
+    local = to_agent(moved.flatten(0, 1), facing.flatten(0, 1)).unflatten(0, moved.shape[:2])
+    total = (local * far[..., None]).sum(dim=1)  # (B, 2)
     return torch.atan2(total[:, 1], total[:, 0])
 
 

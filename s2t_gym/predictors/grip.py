@@ -69,7 +69,13 @@ from s2t_gym.data.scenes import (
     NUM_FEATURES,
     WIDTH,
 )
-from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene, turn_headings
+from s2t_gym.predictors.frames import (
+    agent_frame,
+    first_and_last_observed,
+    to_agent,
+    to_scene,
+    turn_headings,
+)
 from s2t_gym.predictors.learned import LearnedPredictor
 
 
@@ -146,12 +152,7 @@ def last_position_and_velocity(
     The velocity is constant velocity's: (last - first observed position) / frames between
     them, zero for an agent seen once.
     """
-    steps = history_mask.shape[2]
-    first = history_mask.float().argmax(dim=2)  # (B, N)
-    last = steps - 1 - history_mask.flip(2).float().argmax(dim=2)  # (B, N)
-    xy = history[..., :2]  # (B, N, T, 2)
-    first_xy = xy.gather(2, first[:, :, None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (B, N, 2)
-    last_xy = xy.gather(2, last[:, :, None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (B, N, 2)
+    first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
     span = (last - first).clamp(min=1).unsqueeze(-1).to(history.dtype)  # (B, N, 1)
     return last_xy, (last_xy - first_xy) / span
 

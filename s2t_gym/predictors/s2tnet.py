@@ -44,7 +44,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, LENGTH, WIDTH
-from s2t_gym.predictors.frames import agent_frame, to_agent, to_scene, turn_headings
+from s2t_gym.predictors.frames import (
+    agent_frame,
+    first_and_last_observed,
+    to_agent,
+    to_scene,
+    turn_headings,
+)
 from s2t_gym.predictors.learned import LearnedPredictor
 
 NUM_CATEGORIES = 5
@@ -161,15 +167,8 @@ def constant_velocity(
 
     The velocity is (last - first observed position) / frames between them.
     """
-    frames = torch.arange(HISTORY_STEPS, device=history.device)
     seen = history_mask.any(dim=2)  # (B, N)
-    first = (
-        torch.where(history_mask, frames, HISTORY_STEPS).amin(dim=2).clamp(max=HISTORY_STEPS - 1)
-    )
-    last = torch.where(history_mask, frames, -1).amax(dim=2).clamp(min=0)  # (B, N)
-    xy = history[..., :2]
-    first_xy = torch.gather(xy, 2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
-    last_xy = torch.gather(xy, 2, last[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
     span = (last - first).clamp(min=1)[..., None]
     velocity = torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
     ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(
