@@ -7,7 +7,8 @@ scene. For the 45 training files, the 8 held-out files and the official test his
 prints how many windows get an angle from ``s2t_gym.predictors.frames.heading_offset`` (which
 reads the history only), and, where the future is known, the share of agents moving more than
 3 m by the last future frame whose heading at the last history frame points within 20
-degrees of that future position, raw and turned, by frames seen and category.
+degrees of that future position, raw and turned, by frames seen and category, and the share
+whose turned heading points the opposite way (within 20 degrees of it).
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ def heading_agreement(windows: SceneBatch) -> dict:
                 "agents": int(chosen.sum()),
                 "raw": share(chosen, 0.0),
                 "turned": share(chosen, offset[:, None]),
+                "reversed": share(chosen, offset[:, None] + math.pi),
             }
     return result
 
@@ -108,7 +110,8 @@ def main() -> None:
         )
         for group in FRAME_GROUPS:
             cells = [
-                f"{category} {row['raw']:.2f} -> {row['turned']:.2f} ({row['agents']})"
+                f"{category} {row['raw']:.2f} -> {row['turned']:.2f}, "
+                f"{row['reversed']:.2f} reversed ({row['agents']})"
                 for category in CATEGORY_TYPES
                 if (row := result.get(f"{group}/{category}"))
             ]
