@@ -53,7 +53,8 @@ def shared_angle(history: torch.Tensor, mask: torch.Tensor) -> float:
 
 
 def heading_agreement(windows: SceneBatch) -> dict:
-    """Windows with an angle; per frames-seen group and category: agents, raw and turned share."""
+    """Windows with an angle; per frames-seen group and category: agents and the share of
+    headings pointing their way raw, turned, and turned but reversed."""
     history = torch.from_numpy(windows.history)
     mask = torch.from_numpy(windows.history_mask)
     offset = heading_offset(history[..., :2], history[..., HEADING], mask)
