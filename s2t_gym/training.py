@@ -222,27 +222,17 @@ class WindowSet:
         width = max(int(self.width[index].max()), 1)
         return {k: v[index, :width] for k, v in self.data.items()}
 
-    def batches(
-        self, batch_size: int, generator: torch.Generator, together: int = 1
-    ) -> list[np.ndarray]:
-        """One epoch: shuffled windows, sorted by agent count within chunks of 16 batches.
-
-        Runs of ``together`` neighbouring batches, of about the same width, stay side by side
-        through the shuffle (a last incomplete run is dropped). The ``together`` processes of
-        a DDP step take one run between them: a step lasts as long as its widest batch, and
-        batches paired at random would leave the processes waiting for each other for a
-        third of the time.
-        """
+    def batches(self, batch_size: int, generator: torch.Generator) -> list[np.ndarray]:
+        """One epoch: shuffled windows, sorted by agent count within chunks of 16 batches."""
         order = torch.randperm(self.size, generator=generator).numpy()
-        chunk = 16 * batch_size * together
+        chunk = 16 * batch_size
         out = []
         for start in range(0, self.size, chunk):
             part = order[start : start + chunk]
             part = part[np.argsort(self.width[part], kind="stable")]
             out += [part[i : i + batch_size] for i in range(0, part.size, batch_size)]
-        runs = [out[i : i + together] for i in range(0, len(out) - together + 1, together)]
-        shuffled = torch.randperm(len(runs), generator=generator).tolist()
-        return [batch for i in shuffled for batch in runs[i]]
+        shuffled = torch.randperm(len(out), generator=generator).tolist()
+        return [out[i] for i in shuffled]
 
 
 def category_weights(windows: SceneBatch) -> torch.Tensor:
@@ -449,7 +439,7 @@ def train(
     train_files = sorted({Path(str(source)).name for source in train_windows.source})
     validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
     weights = category_weights(data.windows).to(device) if config.category_weights else None
-    per_epoch = len(data.batches(config.batch_size, torch.Generator(), world)) // world
+    per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
         raise ValueError(f"{data.size} training windows are too few for {world} x batch size")
     writer = _writer(log_dir) if rank == 0 and log_dir is not None else None
@@ -499,7 +489,7 @@ def train(
         if epoch_cache[0] != epoch:
             epoch_cache = (
                 epoch,
-                data.batches(config.batch_size, _generator(config.seed, epoch, 0), world),
+                data.batches(config.batch_size, _generator(config.seed, epoch, 0)),
             )
         index = epoch_cache[1][position * world + rank]
         generator = _generator(config.seed, step, rank + 1)

@@ -192,25 +192,6 @@ def test_training_removes_agents_when_asked(tmp_path, windows):
     assert not _weights_equal(weights[0.5], weights[0.0])
 
 
-def test_an_epoch_holds_every_window_once_in_batches_of_like_width(data_dir):
-    windows = load_windows(select_files(data_dir, ["result_9048_3_frame.txt"]), stride=1)
-    data = WindowSet(windows)
-    single = data.batches(8, torch.Generator().manual_seed(0))
-    assert sorted(np.concatenate(single).tolist()) == list(range(data.size))
-    # The same draws with runs of one batch: single-process runs keep their order.
-    again = data.batches(8, torch.Generator().manual_seed(0), 1)
-    assert all(np.array_equal(a, b) for a, b in zip(single, again, strict=True))
-    paired = data.batches(8, torch.Generator().manual_seed(0), 2)
-    assert len(paired) % 2 == 0 and len(paired) >= len(single) - 1
-    widest = np.array([data.width[index].max() for index in paired])
-    # Two processes take batches 2k and 2k + 1 of a step: of about the same width.
-    step_cost = np.maximum(widest[0::2], widest[1::2]).sum()
-    assert step_cost <= 1.1 * widest.sum() / 2
-    shuffled = np.array([data.width[index].max() for index in single])
-    n = len(shuffled) // 2 * 2
-    assert np.maximum(shuffled[0:n:2], shuffled[1:n:2]).sum() > 1.1 * shuffled[:n].sum() / 2
-
-
 def test_category_weights_follow_the_metric(windows):
     weights = category_weights(windows)
     scored = windows.future_mask & windows.considered[:, :, None]
