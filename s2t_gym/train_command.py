@@ -199,10 +199,10 @@ def run_train(args: argparse.Namespace) -> int:
             if best
             else "no validation"
         )
-        print(
-            f"trained {summary['step']} steps in {summary['seconds']:.0f} s; {scores}; "
-            f"wrote {args.out}"
-        )
+        seconds = f"{summary['seconds']:.0f} s"
+        if summary["train_seconds"] > summary["seconds"]:
+            seconds += f" ({summary['train_seconds']:.0f} s with the calls it resumed)"
+        print(f"trained {summary['step']} steps in {seconds}; {scores}; wrote {args.out}")
     if world > 1:
         dist.destroy_process_group()
     return 0

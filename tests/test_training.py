@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import socket
 
 import numpy as np
@@ -416,40 +417,44 @@ def test_ddp_two_processes_end_with_identical_weights(tmp_path, windows):
 
 def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys):
     out = tmp_path / "cli.pt"
-    code = main(
-        [
-            "train",
-            "--predictor",
-            "s2tnet",
-            "--data-dir",
-            str(data_dir),
-            "--train-files",
-            "result_9048_3_frame.txt",
-            "--val-files",
-            "result_9048_1_frame.txt",
-            "--out",
-            str(out),
-            "--steps",
-            "4",
-            "--batch-size",
-            "8",
-            "--warmup",
-            "10",
-            "--val-every",
-            "2",
-            "--threads",
-            "1",
-            "--set",
-            "spatio_temporal_layers=1",
-            "temporal_encoder_layers=1",
-            "decoder_layers=1",
-            "--no-rotate",
-            "--test-rotations",
-            "2",
-        ]
+    args = [
+        "train",
+        "--predictor",
+        "s2tnet",
+        "--data-dir",
+        str(data_dir),
+        "--train-files",
+        "result_9048_3_frame.txt",
+        "--val-files",
+        "result_9048_1_frame.txt",
+        "--out",
+        str(out),
+        "--steps",
+        "4",
+        "--batch-size",
+        "8",
+        "--warmup",
+        "10",
+        "--val-every",
+        "2",
+        "--threads",
+        "1",
+        "--set",
+        "spatio_temporal_layers=1",
+        "temporal_encoder_layers=1",
+        "decoder_layers=1",
+        "--no-rotate",
+        "--test-rotations",
+        "2",
+    ]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "best WSADE" in first and "resumed" not in first
+    # Lengthened and resumed: the time of the call, then that of the whole run.
+    assert main([*args, "--steps", "6", "--resume"]) == 0
+    assert re.search(
+        r"trained 6 steps in \d+ s \(\d+ s with the calls it resumed\)", capsys.readouterr().out
     )
-    assert code == 0
-    assert "best WSADE" in capsys.readouterr().out
     trained = make_predictor("s2tnet", str(out))
     assert trained.config == SMALL and trained.test_rotations == 2
     assert (
