@@ -300,8 +300,6 @@ def test_neighbour_radius_cuts_far_agents_off(scenes):
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="sublayer"):
         S2TNetConfig(sublayer="conv")
-    with pytest.raises(ValueError, match="relative_attention"):
-        S2TNetConfig(relative_attention=True, spatial_attention=False)
     with pytest.raises(ValueError, match="multiple of heads"):
         S2TNetConfig(d_model=30, heads=4)
     with pytest.raises(ValueError, match="history"):

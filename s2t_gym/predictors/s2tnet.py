@@ -116,11 +116,6 @@ class S2TNetConfig:
                 raise ValueError(
                     f"S2TNetConfig.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
                 )
-        if self.relative_attention and not self.spatial_attention:
-            raise ValueError(
-                "S2TNetConfig.relative_attention changes the spatial attention: it needs "
-                "spatial_attention=True"
-            )
 
     @property
     def num_features(self) -> int:
@@ -547,12 +542,11 @@ class S2TNet(nn.Module):
         )
         self.generator = TrajectoryGenerator(config)
         self.dropout = nn.Dropout(config.dropout)
+        relative = config.relative_attention and config.spatial_attention and use_st
         # Linear in the pair features: a bias falling with distance is ALiBi's recency bias
         # in space, and it keeps the cost per pair to one small matmul.
         self.pair_bias = (
-            nn.Linear(PAIR_FEATURES, len(self.spatio_temporal) * config.heads)
-            if config.relative_attention
-            else None
+            nn.Linear(PAIR_FEATURES, len(self.spatio_temporal) * config.heads) if relative else None
         )
 
     def spatial_mask(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
