@@ -47,14 +47,6 @@ def scenes(data_dir) -> SceneBatch:
     return chosen.pad_agents(chosen.num_agents + 3)
 
 
-# Options that change what the invariance tests below must hold for.
-VARIANTS = {
-    "headings": {},
-    "turned-headings": {"heading_offset": True},
-    "relative-attention": {"relative_attention": True},
-}
-
-
 def random_model(**changes) -> S2TNet:
     """An untrained model whose generator is not zero (so outputs depend on every input)."""
     torch.manual_seed(0)
@@ -85,9 +77,9 @@ def test_untrained_model_is_constant_velocity(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_padded_slots_never_change_real_agents(scenes, variant):
-    model = random_model(**VARIANTS[variant])
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_padded_slots_never_change_real_agents(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -103,9 +95,9 @@ def test_padded_slots_never_change_real_agents(scenes, variant):
     torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_unobserved_frames_are_ignored(scenes, variant):
-    model = random_model(**VARIANTS[variant])
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_unobserved_frames_are_ignored(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -114,9 +106,9 @@ def test_unobserved_frames_are_ignored(scenes, variant):
     assert torch.equal(perturbed, reference)
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_permuting_agent_slots_permutes_outputs(scenes, variant):
-    model = random_model(**VARIANTS[variant])
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_permuting_agent_slots_permutes_outputs(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():

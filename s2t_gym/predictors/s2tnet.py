@@ -95,11 +95,6 @@ class S2TNetConfig:
     """Turn each scene's headings by ``frames.heading_offset``, the angle from its headings
     to its agents' directions of motion, so that a heading says where an agent goes (for one
     seen in a single frame, the only clue)."""
-    relative_attention: bool = False
-    """Spatial attention also reads each pair of agents' relative position, distance and
-    relative velocity in that frame: a learned per-layer, per-head bias on the scores, and
-    the attention-weighted mean of the pair features added to each head's output, so that who
-    is where relative to whom need not be worked out from absolute positions."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
@@ -165,28 +160,6 @@ def history_features(
     return torch.cat(parts, dim=-1) * observed
 
 
-PAIR_FEATURES = 5
-
-
-def pair_features(
-    history: torch.Tensor, history_mask: torch.Tensor, config: S2TNetConfig
-) -> torch.Tensor:
-    """(B, N, T, 6), (B, N, T) -> (B, T, N, N, 5): for query i and key j in each frame, the
-    scaled x, y of j relative to i, their distance and j's velocity relative to i's; zero
-    unless both are observed."""
-    observed = history_mask.transpose(1, 2)  # (B, T, N)
-    both = (observed[..., :, None] & observed[..., None, :])[..., None]  # (B, T, N, N, 1)
-    xy = history[..., :2].transpose(1, 2)  # (B, T, N, 2)
-    steps = (history_mask[:, :, 1:] & history_mask[:, :, :-1])[..., None]
-    velocity = torch.where(steps, history[:, :, 1:, :2] - history[:, :, :-1, :2], 0.0)
-    velocity = F.pad(velocity, (0, 0, 1, 0)).transpose(1, 2)  # (B, T, N, 2)
-    offset = (xy[:, :, None] - xy[:, :, :, None]) / config.position_scale  # (B, T, N, N, 2)
-    offset = torch.where(both, offset, 0.0)
-    moving = (velocity[:, :, None] - velocity[:, :, :, None]) / config.velocity_scale
-    parts = [offset, offset.norm(dim=-1, keepdim=True), torch.where(both, moving, 0.0)]
-    return torch.cat(parts, dim=-1).clamp(-10, 10)
-
-
 def constant_velocity(
     history: torch.Tensor, history_mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -231,18 +204,6 @@ class MultiHeadAttention(nn.Module):
             k, v = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:]).chunk(2, dim=-1)
         q, k, v = (self._heads(t) for t in (q, k, v))
         return self._attend(q, k, v, mask, causal)
-
-    def forward_pairs(
-        self, x: torch.Tensor, mask: torch.Tensor, pairs: torch.Tensor, pair_out: nn.Linear
-    ) -> torch.Tensor:
-        """Self-attention of (S, L, C) with additive mask (S, H, L, L) that also averages the
-        pair features (S, L, L, P) with each head's weights, mapped by ``pair_out``."""
-        q, k, v = (self._heads(t) for t in self.qkv(x).chunk(3, dim=-1))  # (S, H, L, C/H)
-        scores = q @ k.transpose(-1, -2) * q.shape[-1] ** -0.5 + mask  # (S, H, L, L)
-        weights = scores.softmax(dim=-1)
-        y = (weights @ v).transpose(1, 2).flatten(2)  # (S, L, C)
-        paired = torch.einsum("shij,sijp->sihp", weights, pairs).flatten(2)  # (S, L, H*P)
-        return self.out(y) + pair_out(paired)
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (S, L, C) -> (S, H, L, C/H)
@@ -322,25 +283,12 @@ class SpatialSelfAttention(nn.Module):
     def __init__(self, config: S2TNetConfig) -> None:
         super().__init__()
         self.attention = MultiHeadAttention(config)
-        self.pair_out = (
-            nn.Linear(config.heads * PAIR_FEATURES, config.d_model)
-            if config.relative_attention
-            else None
-        )
 
-    def forward(
-        self, x: torch.Tensor, mask: torch.Tensor, pairs: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """(B, N, T, C), additive mask (B, T, H|1, N, N) (query, key), pair features
-        (B, T, N, N, P) with ``relative_attention`` -> (B, N, T, C)."""
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C), additive mask (B, T, N, N) (query, key) -> (B, N, T, C)."""
         b, n, t, c = x.shape
         frames = x.transpose(1, 2).reshape(b * t, n, c)  # (B*T, N, C)
-        mask = mask.reshape(b * t, -1, n, n)  # (B*T, H|1, N, N)
-        if self.pair_out is None:
-            y = self.attention(frames, mask=mask)
-        else:
-            pairs = pairs.reshape(b * t, n, n, -1)  # (B*T, N, N, P)
-            y = self.attention.forward_pairs(frames, mask, pairs, self.pair_out)
+        y = self.attention(frames, mask=mask.reshape(b * t, 1, n, n))
         return y.reshape(b, t, n, c).transpose(1, 2)  # (B, N, T, C)
 
 
@@ -419,13 +367,10 @@ class SpatioTemporalEncoderLayer(nn.Module):
         self.norm_temporal = nn.LayerNorm(config.d_model)
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(
-        self, x: torch.Tensor, mask: torch.Tensor, pairs: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """(B, N, T, C), additive spatial mask (B, T, H|1, N, N), pair features (B, T, N, N,
-        P) or None -> (B, N, T, C)."""
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, T, C), additive spatial mask (B, T, N, N) -> (B, N, T, C)."""
         if self.spatial is not None:
-            x = self.norm_spatial(x + self.dropout(self.spatial(x, mask, pairs)))
+            x = self.norm_spatial(x + self.dropout(self.spatial(x, mask)))
         if self.temporal is not None:
             x = self.norm_temporal(x + self.dropout(self.temporal(x)))
         return x
@@ -542,12 +487,6 @@ class S2TNet(nn.Module):
         )
         self.generator = TrajectoryGenerator(config)
         self.dropout = nn.Dropout(config.dropout)
-        relative = config.relative_attention and config.spatial_attention and use_st
-        # Linear in the pair features: a bias falling with distance is ALiBi's recency bias
-        # in space, and it keeps the cost per pair to one small matmul.
-        self.pair_bias = (
-            nn.Linear(PAIR_FEATURES, len(self.spatio_temporal) * config.heads) if relative else None
-        )
 
     def spatial_mask(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
         """(B, T, N, N) bool: query i may attend key j (j observed, near enough; or j == i)."""
@@ -577,14 +516,9 @@ class S2TNet(nn.Module):
             mask = self.spatial_mask(history, history_mask)
             mask = torch.zeros(mask.shape, dtype=x.dtype, device=x.device).masked_fill(
                 ~mask, -math.inf
-            )[:, :, None]  # (B, T, 1, N, N)
-            pairs, masks = None, [mask] * len(self.spatio_temporal)
-            if self.pair_bias is not None:
-                pairs = pair_features(history, history_mask, self.config)  # (B, T, N, N, P)
-                bias = self.pair_bias(pairs).unflatten(-1, (len(masks), -1))  # (B, T, N, N, L, H)
-                masks = list(mask + bias.permute(4, 0, 1, 5, 2, 3))  # L x (B, T, H, N, N)
-            for layer, layer_mask in zip(self.spatio_temporal, masks, strict=True):
-                x = layer(x, layer_mask, pairs)
+            )  # (B, T, N, N)
+            for layer in self.spatio_temporal:
+                x = layer(x, mask)
         memory = x[index]  # (M, T, C)
         key_mask = history_mask[index][:, None, None, :]  # (M, 1, 1, T)
         if self.agent_embedding is not None:
