@@ -22,7 +22,7 @@ from s2t_gym.data.apolloscape import load_windows, select_files, train_files
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import LearnedPredictor, config_from_dict
-from s2t_gym.training import SELECTION_KEY, TrainConfig, train
+from s2t_gym.training import SELECTION_KEY, Recipe, TrainConfig, train
 
 logger = logging.getLogger(__name__)
 
@@ -110,14 +110,23 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="model config fields, e.g. temporal_encoder=False sublayer=fc",
     )
+    parser.add_argument(
+        "--recipe",
+        default=None,
+        metavar="WEIGHTS",
+        help="start from the settings these weights were trained with (shipped weights' name, "
+        "e.g. apolloscape or heldout, or a checkpoint file): training options, model config, "
+        "training files and global batch; options given here override them",
+    )
+    # Options default to None so that a recipe can tell the ones given from the ones not.
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
         if field.type in ("bool", bool):
             parser.add_argument(
                 flag,
                 action=argparse.BooleanOptionalAction,
-                default=field.default,
-                help=_HELP[field.name],
+                default=None,
+                help=f"{_HELP[field.name]} ({'on' if field.default else 'off'})",
             )
         else:
             kind = {"int": positive_int, "float": finite_float}.get(str(field.type), str)
@@ -126,14 +135,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(
                 flag,
                 type=kind,
-                default=field.default,
+                default=None,
                 help=f"{_HELP[field.name]} ({field.default})",
             )
 
 
-def parse_model_settings(cls: type[LearnedPredictor], settings: list[str]) -> Any:
-    """The model config from ``KEY=VALUE`` strings (values as Python literals)."""
-    values: dict[str, Any] = {}
+def parse_model_settings(cls: type[LearnedPredictor], settings: list[str], base: Any = None) -> Any:
+    """The model config from ``KEY=VALUE`` strings (values as Python literals) over ``base``
+    (a config of ``cls``; default: its defaults)."""
+    values: dict[str, Any] = dataclasses.asdict(base) if base is not None else {}
     for item in settings:
         key, sep, text = item.partition("=")
         if not sep:
@@ -143,6 +153,39 @@ def parse_model_settings(cls: type[LearnedPredictor], settings: list[str]) -> An
         except (ValueError, SyntaxError):
             values[key] = text
     return config_from_dict(cls.config_class, values)
+
+
+def train_config(args: argparse.Namespace, recipe: Recipe | None, world: int) -> TrainConfig:
+    """The options given, then the recipe's settings, then ``TrainConfig``'s defaults.
+
+    A recipe's global batch is kept: its per-process batch is scaled to this run's number
+    of processes, unless ``--batch-size`` is given.
+    """
+    base = dataclasses.asdict(recipe.train_config if recipe else TrainConfig())
+    given = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if getattr(args, f.name) is not None
+    }
+    if recipe is not None and "batch_size" not in given and recipe.processes != world:
+        total = recipe.processes * recipe.train_config.batch_size
+        if total % world:
+            raise ValueError(
+                f"recipe {args.recipe}: its global batch of {total} windows does not split "
+                f"over {world} processes; pass --batch-size"
+            )
+        base["batch_size"] = total // world
+        logger.info(
+            "recipe %s ran %d process(es) of batch %d; %d of batch %d here keep its global "
+            "batch of %d",
+            args.recipe,
+            recipe.processes,
+            recipe.train_config.batch_size,
+            world,
+            total // world,
+            total,
+        )
+    return TrainConfig(**{**base, **given})
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -160,12 +203,20 @@ def run_train(args: argparse.Namespace) -> int:
     cls = predictor_class(args.predictor)
     if not (isinstance(cls, type) and issubclass(cls, LearnedPredictor)):
         raise ValueError(f"predictor {args.predictor!r} is not a learned predictor")
-    model_config = parse_model_settings(cls, args.set)
-    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    val_names = list(VALIDATION_FILES) if args.val_files is None else args.val_files
+    recipe = Recipe.of(args.predictor, args.recipe) if args.recipe is not None else None
+    model_config = parse_model_settings(cls, args.set, recipe.model_config if recipe else None)
+    config = train_config(args, recipe, world)
+    if args.val_files is not None:
+        val_names = args.val_files
+    elif recipe is not None and recipe.train_files is not None:
+        val_names = [n for n in VALIDATION_FILES if n not in recipe.train_files]
+    else:
+        val_names = list(VALIDATION_FILES)
     val_names = [] if [n.lower() for n in val_names] == ["none"] else val_names
     val_paths = select_files(args.data_dir, val_names) if val_names else []
-    if args.train_files is None:
+    if args.train_files is None and recipe is not None and recipe.train_files is not None:
+        train_paths = select_files(args.data_dir, recipe.train_files)
+    elif args.train_files is None:
         held = {p.name for p in val_paths}
         train_paths = [p for p in train_files(args.data_dir) if p.name not in held]
     else:

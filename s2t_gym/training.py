@@ -37,6 +37,7 @@ from s2t_gym.metrics import CATEGORY_WEIGHTS, DisplacementMetrics
 from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import (
     LearnedPredictor,
+    config_from_dict,
     rotate_history,
     rotate_xy,
     save_checkpoint,
@@ -165,6 +166,47 @@ class TrainConfig:
                 f"TrainConfig.ema_warmup: expected at least 2 (1 would freeze the average at "
                 f"the initial weights), got {self.ema_warmup}"
             )
+
+
+@dataclass
+class Recipe:
+    """How a checkpoint was trained: the settings ``s2t-gym train --recipe`` starts from."""
+
+    train_config: TrainConfig
+    model_config: Any
+    train_files: list[str] | None
+    """The sequence files it learned; None where the checkpoint does not say."""
+    processes: int
+    """Training processes (the global batch is ``processes`` x ``train_config.batch_size``)."""
+
+    @classmethod
+    def of(cls, predictor_name: str, checkpoint: str | os.PathLike[str]) -> Recipe:
+        """The recipe recorded in ``checkpoint``: a file or shipped weights' name.
+
+        Fields a checkpoint predates take their defaults, which are what it was trained with;
+        the test rotations are those its predictor averages.
+        """
+        predictor = predictor_class(predictor_name)
+        if not (isinstance(predictor, type) and issubclass(predictor, LearnedPredictor)):
+            raise ValueError(f"predictor {predictor_name!r} is not a learned predictor")
+        data, source = predictor.read_checkpoint(checkpoint)
+        if data.get("predictor") != predictor.name:
+            raise ValueError(
+                f"{source}: checkpoint of predictor {data.get('predictor')!r}, expected "
+                f"{predictor.name!r}"
+            )
+        if "train_config" not in data:
+            raise ValueError(
+                f"{source}: no 'train_config' entry, so no recipe; name shipped weights "
+                f"({', '.join(predictor.shipped_datasets())}) or a file from `s2t-gym train`"
+            )
+        settings = {**data["train_config"], "test_rotations": int(data.get("test_rotations") or 0)}
+        return cls(
+            train_config=config_from_dict(TrainConfig, settings),
+            model_config=config_from_dict(predictor.config_class, data.get("config", {})),
+            train_files=data.get("train_files"),
+            processes=int(data.get("processes", 1)),
+        )
 
 
 def noam_rate(step: int, config: TrainConfig, d_model: int) -> float:
@@ -478,7 +520,13 @@ def train(
                 copy.deepcopy(final),
                 config.test_rotations or None,
                 train_files=train_files,
-            ).save(out, train_config=dataclasses.asdict(config), step=step, scores=scores)
+            ).save(
+                out,
+                train_config=dataclasses.asdict(config),
+                processes=world,
+                step=step,
+                scores=scores,
+            )
 
     loss_value = float("nan")
     while step < config.steps:

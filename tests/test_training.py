@@ -16,10 +16,13 @@ import torch.multiprocessing as mp
 from s2t_gym.cli import build_parser, main
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
+from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors import make_predictor
 from s2t_gym.predictors.s2tnet import S2TNetConfig
+from s2t_gym.train_command import train_config
 from s2t_gym.training import (
     SELECTION_KEY,
+    Recipe,
     TrainConfig,
     WindowSet,
     augment,
@@ -511,9 +514,64 @@ def test_cli_train_accepts_zero_where_zero_means_something(capsys):
     parser = build_parser("train")
     given = ["--seed", "0", "--ema-start", "0", "--agent-dropout", "0"]
     args = parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", *given])
-    assert args.seed == 0 and args.decay_steps == 0 and args.ema_start == 0
-    assert args.agent_dropout == 0.0
-    assert parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt"]).seed == 0
+    config = train_config(args, None, world=1)
+    assert config.seed == 0 and config.decay_steps == 0 and config.ema_start == 0
+    assert config.agent_dropout == 0.0
+    plain = parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt"])
+    assert train_config(plain, None, world=1) == TrainConfig()
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", "--seed", "-1"])
     assert "--seed: expected an integer >= 0, got -1" in capsys.readouterr().err
+
+
+def test_shipped_weights_carry_the_recipe_that_trained_them():
+    heldout = Recipe.of("s2tnet", "heldout")
+    assert heldout.processes == 2 and heldout.train_config.batch_size == 16
+    assert heldout.train_config.backwards and heldout.train_config.steps == 10000
+    assert heldout.train_config.test_rotations == 2 and heldout.model_config.heading_offset
+    assert len(heldout.train_files) == 45 and not set(heldout.train_files) & set(VALIDATION_FILES)
+    assert Recipe.of("grip", "heldout").processes == 1
+    with pytest.raises(ValueError, match="expected 's2tnet'"):
+        Recipe.of("s2tnet", make_predictor("grip").shipped_weights("heldout"))
+
+
+def test_recipe_options_yield_to_the_ones_given_and_keep_the_global_batch():
+    parser = build_parser("train")
+    base = ["train", "--predictor", "s2tnet", "--recipe", "heldout", "--out", "m.pt"]
+    recipe = Recipe.of("s2tnet", "heldout")
+    alone = train_config(parser.parse_args([*base, "--steps", "3", "--no-backwards"]), recipe, 1)
+    assert alone.steps == 3 and not alone.backwards and alone.batch_size == 32
+    assert alone.lr_scale == recipe.train_config.lr_scale == 0.127
+    pair = train_config(parser.parse_args(base), recipe, 2)
+    assert pair == recipe.train_config
+    given = train_config(parser.parse_args([*base, "--batch-size", "8"]), recipe, 1)
+    assert given.batch_size == 8
+    with pytest.raises(ValueError, match="does not split over 3 processes"):
+        train_config(parser.parse_args(base), recipe, 3)
+
+
+def test_cli_train_repeats_a_checkpoints_recipe(tmp_path, data_dir, caplog):
+    first, second = tmp_path / "first.pt", tmp_path / "second.pt"
+    name = "result_9048_3_frame.txt"
+    args = ["train", "--predictor", "s2tnet", "--data-dir", str(data_dir), "--threads", "1"]
+    small = ["spatio_temporal_layers=1", "temporal_encoder_layers=1", "decoder_layers=1"]
+    assert main([*args, "--train-files", name, "--val-files", "none", "--out", str(first),
+                 "--steps", "2", "--batch-size", "8", "--warmup", "7", "--agent-dropout",
+                 "0.3", "--set", *small, "dropout=0.2"]) == 0  # fmt: skip
+    with caplog.at_level("INFO"):
+        assert main([*args, "--recipe", str(first), "--out", str(second), "--steps", "1"]) == 0
+    # The same files, the same model, the same recipe but for the option given.
+    assert "training on 1 files" in caplog.text and "validating on 8" in caplog.text
+    repeated = torch.load(second, weights_only=True)
+    original = torch.load(first, weights_only=True)
+    assert repeated["train_files"] == original["train_files"] == [name]
+    assert repeated["config"] == original["config"] and repeated["config"]["dropout"] == 0.2
+    # 0 test rotations meant the predictor's default; the recipe names the number it used.
+    rotations = original["test_rotations"]
+    assert repeated["train_config"] == {
+        **original["train_config"],
+        "steps": 1,
+        "test_rotations": rotations,
+    }
+    assert repeated["test_rotations"] == rotations == 4
+    assert repeated["processes"] == 1

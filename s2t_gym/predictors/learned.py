@@ -224,6 +224,13 @@ class LearnedPredictor(Predictor):
 
         ``"highway"`` names the weights trained on highway-env traffic, where shipped.
         """
+        return cls.from_checkpoint(*cls.read_checkpoint(checkpoint))
+
+    @classmethod
+    def read_checkpoint(
+        cls, checkpoint: str | os.PathLike[str] | None = None
+    ) -> tuple[dict[str, Any], str]:
+        """The checkpoint dict of ``checkpoint`` (as ``load`` finds it) and the file it is in."""
         path = Path(checkpoint) if checkpoint is not None else cls.shipped_weights()
         if checkpoint is not None and not path.is_file() and path.name == str(checkpoint):
             shipped = cls.shipped_weights(str(checkpoint))
@@ -243,4 +250,4 @@ class LearnedPredictor(Predictor):
             data = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:
             raise ValueError(f"{path}: cannot read the checkpoint ({error})") from error
-        return cls.from_checkpoint(data, str(path))
+        return data, str(path)
