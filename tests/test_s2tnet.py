@@ -77,17 +77,9 @@ def test_untrained_model_is_constant_velocity(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
 
 
-# Model variants whose masking is tested: the paper's, turned headings, pre-LN.
-VARIANTS = {
-    "headings": {},
-    "turned-headings": {"heading_offset": True},
-    "pre-ln": {"norm_first": True},
-}
-
-
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_padded_slots_never_change_real_agents(scenes, variant):
-    model = random_model(**VARIANTS[variant])
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_padded_slots_never_change_real_agents(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -103,9 +95,9 @@ def test_padded_slots_never_change_real_agents(scenes, variant):
     torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_unobserved_frames_are_ignored(scenes, variant):
-    model = random_model(**VARIANTS[variant])
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_unobserved_frames_are_ignored(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -114,9 +106,9 @@ def test_unobserved_frames_are_ignored(scenes, variant):
     assert torch.equal(perturbed, reference)
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_permuting_agent_slots_permutes_outputs(scenes, variant):
-    model = random_model(**VARIANTS[variant])
+@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
+def test_permuting_agent_slots_permutes_outputs(scenes, turned):
+    model = random_model(heading_offset=turned)
     history, mask, category = inputs(scenes)
     order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -209,11 +201,10 @@ def test_decoder_is_causal(scenes):
     assert not torch.allclose(changed[:, 4:], reference[:, 4:])
 
 
-@pytest.mark.parametrize("norm_first", [False, True], ids=["post-ln", "pre-ln"])
-def test_cached_step_decoding_equals_the_parallel_causal_pass(scenes, norm_first):
+def test_cached_step_decoding_equals_the_parallel_causal_pass(scenes):
     """Inference decodes one position at a time from caches; training runs all positions at
     once under the causal mask. Both give the same outputs."""
-    model = random_model(norm_first=norm_first)
+    model = random_model()
     with torch.no_grad():
         memory, key_mask, cv, axis = _encoded(model, scenes)
         caches = [{} for _ in model.decoder]
@@ -228,13 +219,11 @@ def test_cached_step_decoding_equals_the_parallel_causal_pass(scenes, norm_first
     torch.testing.assert_close(parallel, steps[:, 1:], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize(
-    "changes", [{"sublayer": "sc"}, {"sublayer": "fc"}, {"norm_first": True}], ids=str
-)
-def test_training_pass_matches_inference_without_dropout(scenes, changes):
+@pytest.mark.parametrize("sublayer", ["sc", "fc"])
+def test_training_pass_matches_inference_without_dropout(scenes, sublayer):
     """With dropout off, the training forward (detached rollout, then one parallel pass with
     gradients) predicts exactly what inference does."""
-    model = random_model(dropout=0.0, **changes)
+    model = random_model(sublayer=sublayer, dropout=0.0)
     with torch.no_grad():
         inference = model.eval()(*inputs(scenes))
     training = model.train()(*inputs(scenes))

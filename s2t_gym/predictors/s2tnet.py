@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import ClassVar
@@ -97,10 +97,6 @@ class S2TNetConfig:
     seen in a single frame, the only clue)."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
-    norm_first: bool = False
-    """LayerNorm on each sub-layer's input and once at the end of each stack (pre-LN),
-    instead of after each residual sum (the paper's post-LN, which puts all 42 of the model's
-    normalisations on the residual path, between the loss and the embedding)."""
 
     def __post_init__(self) -> None:
         if self.d_model % self.heads:
@@ -356,19 +352,6 @@ class FeedForward(nn.Module):
         return self(x)
 
 
-def residual(
-    x: torch.Tensor,
-    sublayer: Callable[[torch.Tensor], torch.Tensor],
-    norm: nn.LayerNorm,
-    dropout: nn.Dropout,
-    norm_first: bool,
-) -> torch.Tensor:
-    """x plus the sub-layer's output, normalised after the sum or, pre-LN, before the sub-layer."""
-    if norm_first:
-        return x + dropout(sublayer(norm(x)))
-    return norm(x + dropout(sublayer(x)))
-
-
 def _sublayer(config: S2TNetConfig, causal: bool) -> nn.Module:
     return SeparableConvolution(config, causal) if config.sublayer == "sc" else FeedForward(config)
 
@@ -383,17 +366,13 @@ class SpatioTemporalEncoderLayer(nn.Module):
         self.norm_spatial = nn.LayerNorm(config.d_model)
         self.norm_temporal = nn.LayerNorm(config.d_model)
         self.dropout = nn.Dropout(config.dropout)
-        self.norm_first = config.norm_first
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, N, T, C), additive spatial mask (B, T, N, N) -> (B, N, T, C)."""
         if self.spatial is not None:
-            spatial = self.spatial
-            x = residual(
-                x, lambda h: spatial(h, mask), self.norm_spatial, self.dropout, self.norm_first
-            )
+            x = self.norm_spatial(x + self.dropout(self.spatial(x, mask)))
         if self.temporal is not None:
-            x = residual(x, self.temporal, self.norm_temporal, self.dropout, self.norm_first)
+            x = self.norm_temporal(x + self.dropout(self.temporal(x)))
         return x
 
 
@@ -407,18 +386,11 @@ class TemporalEncoderLayer(nn.Module):
         self.norm_attention = nn.LayerNorm(config.d_model)
         self.norm_sublayer = nn.LayerNorm(config.d_model)
         self.dropout = nn.Dropout(config.dropout)
-        self.norm_first = config.norm_first
 
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         """(M, T, C), observed frames (M, 1, 1, T) bool -> (M, T, C)."""
-        x = residual(
-            x,
-            lambda h: self.attention(h, mask=key_mask),
-            self.norm_attention,
-            self.dropout,
-            self.norm_first,
-        )
-        return residual(x, self.sublayer, self.norm_sublayer, self.dropout, self.norm_first)
+        x = self.norm_attention(x + self.dropout(self.attention(x, mask=key_mask)))
+        return self.norm_sublayer(x + self.dropout(self.sublayer(x)))
 
 
 class TemporalDecoderLayer(nn.Module):
@@ -431,18 +403,14 @@ class TemporalDecoderLayer(nn.Module):
         self.sublayer = _sublayer(config, causal=True)
         self.norms = nn.ModuleList(nn.LayerNorm(config.d_model) for _ in range(3))
         self.dropout = nn.Dropout(config.dropout)
-        self.norm_first = config.norm_first
 
     def forward(
         self, y: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor
     ) -> torch.Tensor:
         """(M, L, C) decoder states, (M, T, C) encoder output, (M, 1, 1, T) -> (M, L, C)."""
-        return self._layer(
-            y,
-            lambda h: self.self_attention(h, causal=True),
-            lambda h: self.cross_attention(h, memory, key_mask),
-            self.sublayer,
-        )
+        y = self.norms[0](y + self.dropout(self.self_attention(y, causal=True)))
+        y = self.norms[1](y + self.dropout(self.cross_attention(y, memory, key_mask)))
+        return self.norms[2](y + self.dropout(self.sublayer(y)))
 
     def step(
         self,
@@ -452,21 +420,10 @@ class TemporalDecoderLayer(nn.Module):
         cache: dict[str, torch.Tensor],
     ) -> torch.Tensor:
         """``forward``'s output at one new position (M, 1, C), the earlier ones in ``cache``."""
-        return self._layer(
-            y,
-            lambda h: self.self_attention.step(h, cache),
-            lambda h: self.cross_attention.step_memory(h, memory, key_mask, cache),
-            lambda h: self.sublayer.step(h, cache),
-        )
-
-    def _layer(
-        self,
-        y: torch.Tensor,
-        *sublayers: Callable[[torch.Tensor], torch.Tensor],
-    ) -> torch.Tensor:
-        for sublayer, norm in zip(sublayers, self.norms, strict=True):
-            y = residual(y, sublayer, norm, self.dropout, self.norm_first)
-        return y
+        y = self.norms[0](y + self.dropout(self.self_attention.step(y, cache)))
+        attended = self.cross_attention.step_memory(y, memory, key_mask, cache)
+        y = self.norms[1](y + self.dropout(attended))
+        return self.norms[2](y + self.dropout(self.sublayer.step(y, cache)))
 
 
 class TrajectoryGenerator(nn.Module):
@@ -530,9 +487,6 @@ class S2TNet(nn.Module):
         )
         self.generator = TrajectoryGenerator(config)
         self.dropout = nn.Dropout(config.dropout)
-        # Pre-LN leaves each stack's residual sum unnormalised; post-LN needs nothing here.
-        final_norm = nn.LayerNorm if config.norm_first else lambda _: nn.Identity()
-        self.encoder_norm, self.decoder_norm = final_norm(c), final_norm(c)
 
     def spatial_mask(self, history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
         """(B, T, N, N) bool: query i may attend key j (j observed, near enough; or j == i)."""
@@ -582,7 +536,7 @@ class S2TNet(nn.Module):
             memory = memory + self.agent_embedding(local)
         for layer in self.temporal_encoder:
             memory = layer(memory, key_mask)
-        return self.encoder_norm(memory), key_mask
+        return memory, key_mask
 
     def decode(
         self,
@@ -602,7 +556,6 @@ class S2TNet(nn.Module):
         y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
         for layer in self.decoder:
             y = layer(y, memory, key_mask)
-        y = self.decoder_norm(y)
         return to_scene(self.generator(y, cv.norm(dim=-1)[:, None, None]), axis)
 
     def decode_step(
@@ -629,7 +582,7 @@ class S2TNet(nn.Module):
         y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
         for layer, cache in zip(self.decoder, caches, strict=True):
             y = layer.step(y, memory, key_mask, cache)
-        return to_scene(self.generator(self.decoder_norm(y), speed)[:, 0], axis)
+        return to_scene(self.generator(y, speed)[:, 0], axis)
 
     def forward(
         self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
