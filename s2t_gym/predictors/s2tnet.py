@@ -32,6 +32,7 @@ to predict, F input features.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Iterator
@@ -302,10 +303,12 @@ class TemporalConvolution(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, N, T, C) -> (B, N, T, C)."""
-        k = self.conv.kernel_size[0]
+        k, t = self.conv.kernel_size[0], x.shape[2]
         padded = F.pad(x, (0, 0, k // 2, (k - 1) // 2))  # (B, N, T + K - 1, C)
         # One matmul over the K-frame windows: a small CPU convolution call costs far more.
-        windows = padded.unfold(2, k, 1).flatten(3)  # (B, N, T, C*K)
+        # Stacked shifted slices, not unfold: their backward is much cheaper on CPU.
+        windows = torch.stack([padded[:, :, i : i + t] for i in range(k)], -1)  # (B, N, T, C, K)
+        windows = windows.flatten(3)  # (B, N, T, C*K), the order of the weight's flatten(1)
         return F.relu(F.linear(windows, self.conv.weight.flatten(1), self.conv.bias))
 
 
@@ -322,8 +325,12 @@ class SeparableConvolution(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(S, L, C) -> (S, L, C)."""
-        windows = F.pad(x, (0, 0, *self.padding)).unfold(1, self.kernel, 1)  # (S, L, C, K)
-        y = (windows * self.depthwise.weight[:, 0]).sum(-1) + self.depthwise.bias  # (S, L, C)
+        padded, length = F.pad(x, (0, 0, *self.padding)), x.shape[1]  # (S, L + K - 1, C)
+        weight = self.depthwise.weight[:, 0]  # (C, K)
+        # A sum over shifted slices, not unfold: its backward is much cheaper on CPU.
+        y = self.depthwise.bias + sum(
+            padded[:, i : i + length] * weight[:, i] for i in range(self.kernel)
+        )  # (S, L, C)
         return self.project(F.relu(self.expand(y)))
 
     def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -618,9 +625,10 @@ class S2TNet(nn.Module):
         last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
         first = torch.where(history_mask[index][:, -2:-1], last_step, cv)  # (M, 2)
         detached = self.training and self.config.decoder_training == "detached"
-        # The detached rollout runs without dropout, as the decoder's inputs will at test time.
+        # The detached rollout runs without dropout, as the decoder's inputs will at test time,
+        # and in inference mode (no autograd bookkeeping at all on its many small operations).
         with (
-            torch.set_grad_enabled(torch.is_grad_enabled() and not detached),
+            torch.inference_mode() if detached else contextlib.nullcontext(),
             _dropout(self, enabled=self.training and not detached),
         ):
             caches: list[dict[str, torch.Tensor]] = [{} for _ in self.decoder]
