@@ -72,14 +72,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=None,
         metavar="F",
-        help="training sequences (default: every file not in --val-files)",
+        help="training sequences (default: the recipe's, else every file not in --val-files)",
     )
     parser.add_argument(
         "--val-files",
         nargs="+",
         default=None,
         metavar="F",
-        help="held-out sequences (default: the fixed split; 'none': no validation)",
+        help="held-out sequences (default: the fixed split, less the recipe's training files; "
+        "'none': no validation)",
     )
     parser.add_argument("--out", required=True, help="checkpoint of the best (or last) model")
     parser.add_argument(
