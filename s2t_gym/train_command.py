@@ -207,16 +207,17 @@ def run_train(args: argparse.Namespace) -> int:
     recipe = Recipe.of(args.predictor, args.recipe) if args.recipe is not None else None
     model_config = parse_model_settings(cls, args.set, recipe.model_config if recipe else None)
     config = train_config(args, recipe, world)
+    recipe_files = recipe.train_files if recipe is not None else None
     if args.val_files is not None:
         val_names = args.val_files
-    elif recipe is not None and recipe.train_files is not None:
-        val_names = [n for n in VALIDATION_FILES if n not in recipe.train_files]
+    elif recipe_files is not None:
+        val_names = [n for n in VALIDATION_FILES if n not in recipe_files]
     else:
         val_names = list(VALIDATION_FILES)
     val_names = [] if [n.lower() for n in val_names] == ["none"] else val_names
     val_paths = select_files(args.data_dir, val_names) if val_names else []
-    if args.train_files is None and recipe is not None and recipe.train_files is not None:
-        train_paths = select_files(args.data_dir, recipe.train_files)
+    if args.train_files is None and recipe_files is not None:
+        train_paths = select_files(args.data_dir, recipe_files)
     elif args.train_files is None:
         held = {p.name for p in val_paths}
         train_paths = [p for p in train_files(args.data_dir) if p.name not in held]

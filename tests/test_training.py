@@ -535,6 +535,16 @@ def test_shipped_weights_carry_the_recipe_that_trained_them():
         Recipe.of("s2tnet", make_predictor("grip").shipped_weights("heldout"))
 
 
+def test_a_recipe_must_be_a_training_checkpoint(tmp_path, capsys):
+    bare = tmp_path / "bare.pt"
+    make_predictor("s2tnet").save(bare)  # weights and config, no training recipe
+    with pytest.raises(ValueError, match="no 'train_config' entry, so no recipe"):
+        Recipe.of("s2tnet", bare)
+    args = ["train", "--predictor", "s2tnet", "--out", str(tmp_path / "m.pt"), "--recipe"]
+    assert main([*args, "nosuch"]) == 2
+    assert "nosuch: no such checkpoint file, nor shipped weights" in capsys.readouterr().err
+
+
 def test_recipe_options_yield_to_the_ones_given_and_keep_the_global_batch():
     parser = build_parser("train")
     base = ["train", "--predictor", "s2tnet", "--recipe", "heldout", "--out", "m.pt"]
