@@ -439,8 +439,15 @@ def train(
     model = cls.model_class(model_config).to(device)
     ema = copy.deepcopy(model) if config.ema_decay else None
     adam = torch.optim.AdamW if config.weight_decay else torch.optim.Adam
+    # The fused step updates every tensor in one kernel: several times faster than a loop
+    # over the model's hundreds of small tensors.
     optimizer = adam(
-        model.parameters(), lr=0.0, betas=(0.9, 0.98), eps=1e-9, weight_decay=config.weight_decay
+        model.parameters(),
+        lr=0.0,
+        betas=(0.9, 0.98),
+        eps=1e-9,
+        weight_decay=config.weight_decay,
+        fused=True,
     )
     summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
     step = 0

@@ -635,15 +635,16 @@ class S2TNet(nn.Module):
             cv_local = to_agent(cv, axis)[:, None]  # (M, 1, 2)
             speed = cv.norm(dim=-1)[:, None, None]  # (M, 1, 1)
             rollout = [first]
-            for position in range(FUTURE_STEPS):
+            # The parallel pass reads the rollout's inputs only: its last step is not needed.
+            for position in range(FUTURE_STEPS - 1 if detached else FUTURE_STEPS):
                 correction = self.decode_step(
                     memory, key_mask, rollout[-1], cv_local, speed, axis, position, caches
                 )  # (M, 2)
                 rollout.append(base + correction)
-            steps = torch.stack(rollout, dim=1)  # (M, 7, 2)
+            steps = torch.stack(rollout, dim=1)  # (M, 7, 2); (M, 6, 2) when detached
         if detached:
             # One parallel causal pass on the model's own rollout, with gradients.
-            steps = base[:, None] + self.decode(memory, key_mask, steps[:, :-1], cv, axis)
+            steps = base[:, None] + self.decode(memory, key_mask, steps, cv, axis)
         else:
             steps = steps[:, 1:]  # (M, 6, 2)
         future = last_xy[index][:, None] + steps.cumsum(dim=1)  # (M, 6, 2)
