@@ -439,8 +439,8 @@ def train(
     model = cls.model_class(model_config).to(device)
     ema = copy.deepcopy(model) if config.ema_decay else None
     adam = torch.optim.AdamW if config.weight_decay else torch.optim.Adam
-    # The fused step updates every tensor in one kernel: several times faster than a loop
-    # over the model's hundreds of small tensors.
+    # The fused step updates all of the model's small tensors in one kernel: on CPU about 7 x
+    # faster than the default multi-tensor step (benchmarks/RESULTS.md).
     optimizer = adam(
         model.parameters(),
         lr=0.0,
