@@ -37,6 +37,12 @@ ABLATIONS = {
     "6 coordinates only": {"features": "coordinates"},
     "7 15 m neighbours": {"neighbour_radius": 15.0},
 }
+# The steps before the network that rewrite its inputs: none, turned headings, joined tracks.
+INPUT_STEPS = {
+    "headings": {},
+    "turned-headings": {"heading_offset": True},
+    "joined-tracks": {"heading_offset": True, "join_tracks": 2.0},
+}
 
 
 @pytest.fixture(scope="module")
@@ -77,9 +83,9 @@ def test_untrained_model_is_constant_velocity(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-4)
 
 
-@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
-def test_padded_slots_never_change_real_agents(scenes, turned):
-    model = random_model(heading_offset=turned)
+@pytest.mark.parametrize("changes", list(INPUT_STEPS.values()), ids=list(INPUT_STEPS))
+def test_padded_slots_never_change_real_agents(scenes, changes):
+    model = random_model(**changes)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -95,9 +101,9 @@ def test_padded_slots_never_change_real_agents(scenes, turned):
     torch.testing.assert_close(narrow, reference[:, : compact.num_agents], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
-def test_unobserved_frames_are_ignored(scenes, turned):
-    model = random_model(heading_offset=turned)
+@pytest.mark.parametrize("changes", list(INPUT_STEPS.values()), ids=list(INPUT_STEPS))
+def test_unobserved_frames_are_ignored(scenes, changes):
+    model = random_model(**changes)
     history, mask, category = inputs(scenes)
     with torch.no_grad():
         reference = model(history, mask, category)
@@ -106,9 +112,9 @@ def test_unobserved_frames_are_ignored(scenes, turned):
     assert torch.equal(perturbed, reference)
 
 
-@pytest.mark.parametrize("turned", [False, True], ids=["headings", "turned-headings"])
-def test_permuting_agent_slots_permutes_outputs(scenes, turned):
-    model = random_model(heading_offset=turned)
+@pytest.mark.parametrize("changes", list(INPUT_STEPS.values()), ids=list(INPUT_STEPS))
+def test_permuting_agent_slots_permutes_outputs(scenes, changes):
+    model = random_model(**changes)
     history, mask, category = inputs(scenes)
     order = torch.randperm(scenes.num_agents, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -294,6 +300,8 @@ def test_config_rejects_bad_values():
         S2TNetConfig(sublayer="conv")
     with pytest.raises(ValueError, match="multiple of heads"):
         S2TNetConfig(d_model=30, heads=4)
+    with pytest.raises(ValueError, match="join_tracks"):
+        S2TNetConfig(join_tracks=-1.0)
     with pytest.raises(ValueError, match="history"):
         S2TNet(S2TNetConfig())(torch.zeros(1, 2, 5, 6), torch.ones(1, 2, 5, dtype=torch.bool), None)
 
@@ -413,10 +421,11 @@ def test_shipped_weights_by_name(tmp_path, monkeypatch):
 
 
 def test_shipped_weights_are_the_documented_recipe() -> None:
-    """benchmarks/RESULTS.md's S2TNet recipe: the default model, headings turned back."""
+    """benchmarks/RESULTS.md's S2TNet recipe: the default model, headings turned back,
+    broken tracks joined within 2 m."""
     for name in ("apolloscape", "heldout"):
         predictor = make_predictor("s2tnet", name)
-        assert predictor.config == S2TNetConfig(heading_offset=True), name
+        assert predictor.config == S2TNetConfig(heading_offset=True, join_tracks=2.0), name
         assert predictor.test_rotations == 2, name
 
 

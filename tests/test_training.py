@@ -529,6 +529,7 @@ def test_shipped_weights_carry_the_recipe_that_trained_them():
     assert heldout.processes == 2 and heldout.train_config.batch_size == 16
     assert heldout.train_config.backwards and heldout.train_config.steps == 10000
     assert heldout.train_config.test_rotations == 2 and heldout.model_config.heading_offset
+    assert heldout.model_config.join_tracks == 2.0
     assert len(heldout.train_files) == 45 and not set(heldout.train_files) & set(VALIDATION_FILES)
     assert Recipe.of("grip", "heldout").processes == 1
     with pytest.raises(ValueError, match="expected 's2tnet'"):

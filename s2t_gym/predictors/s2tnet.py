@@ -21,6 +21,9 @@ Departures from the public implementation, each for a reason:
 * ApolloScape's headings are turned from the positions' frame by an angle per scene; with
   ``heading_offset`` the model first turns them back (``frames.heading_offset``, estimated
   from the agents that moved), so that an agent seen in one frame only has a direction;
+* a tracker that loses an agent and finds it again gives it a new object id; with
+  ``join_tracks`` the model first joins such broken tracks (``tracks.join_tracks``), so
+  that the found agent has its past, and a velocity;
 * the encoder runs once; decoding is causal in training and inference alike. Inference
   decodes one position at a time from per-layer caches; training feeds the decoder its own
   detached rollout (teacher forcing learns to copy the previous true step and drifts at
@@ -53,6 +56,7 @@ from s2t_gym.predictors.frames import (
     turn_headings,
 )
 from s2t_gym.predictors.learned import LearnedPredictor
+from s2t_gym.predictors.tracks import join_tracks
 
 NUM_CATEGORIES = 5
 
@@ -96,12 +100,17 @@ class S2TNetConfig:
     """Turn each scene's headings by ``frames.heading_offset``, the angle from its headings
     to its agents' directions of motion, so that a heading says where an agent goes (for one
     seen in a single frame, the only clue)."""
+    join_tracks: float = 0.0
+    """Radius (m) within which a track broken by a new object id is joined again
+    (``tracks.join_tracks``) before anything else reads the history; 0: never."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
     def __post_init__(self) -> None:
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} is not a multiple of heads {self.heads}")
+        if self.join_tracks < 0:
+            raise ValueError(f"S2TNetConfig.join_tracks: a radius >= 0, got {self.join_tracks}")
         choices = {
             "sublayer": ("sc", "fc"),
             "features": ("all", "coordinates"),
@@ -607,9 +616,13 @@ class S2TNet(nn.Module):
                 f"{tuple(history_mask.shape)}"
             )
         history_mask = history_mask.bool()
+        baseline, velocity, last_xy = constant_velocity(history, history_mask)
+        if self.config.join_tracks:
+            # The agents not predicted keep the baseline of their own, unjoined track.
+            history, history_mask = join_tracks(history, history_mask, self.config.join_tracks)
+            _, velocity, last_xy = constant_velocity(history, history_mask)
         if self.config.heading_offset:
             history = turn_headings(history, history_mask)
-        baseline, velocity, last_xy = constant_velocity(history, history_mask)
         index = history_mask[:, :, -1].nonzero(as_tuple=True)  # agents to predict: (M,), (M,)
         if index[0].numel() == 0:
             return baseline
