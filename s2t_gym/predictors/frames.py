@@ -47,6 +47,15 @@ def first_and_last_observed(
     return first, last, first_xy, last_xy
 
 
+def mean_velocity(
+    first: torch.Tensor, last: torch.Tensor, first_xy: torch.Tensor, last_xy: torch.Tensor
+) -> torch.Tensor:
+    """(B, N, 2) constant velocity's velocity from ``first_and_last_observed``'s outputs:
+    (last - first observed position) / frames between them; zero for an agent seen once."""
+    span = (last - first).clamp(min=1)[..., None]
+    return torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
+
+
 def heading_offset(
     history_xy: torch.Tensor,
     history_heading: torch.Tensor,

@@ -51,6 +51,7 @@ from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, 
 from s2t_gym.predictors.frames import (
     agent_frame,
     first_and_last_observed,
+    mean_velocity,
     to_agent,
     to_scene,
     turn_headings,
@@ -179,8 +180,7 @@ def constant_velocity(
     """
     seen = history_mask.any(dim=2)  # (B, N)
     first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
-    span = (last - first).clamp(min=1)[..., None]
-    velocity = torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
+    velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
     ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(
         1, FUTURE_STEPS + 1, device=history.device
     )  # (B, N, 6)

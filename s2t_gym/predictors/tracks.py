@@ -15,7 +15,7 @@ import math
 import torch
 
 from s2t_gym.data.scenes import BIG_VEHICLE, CATEGORY, CYCLIST, PEDESTRIAN, SMALL_VEHICLE
-from s2t_gym.predictors.frames import first_and_last_observed
+from s2t_gym.predictors.frames import first_and_last_observed, mean_velocity
 
 
 def _kind(category: torch.Tensor) -> torch.Tensor:
@@ -43,9 +43,8 @@ def join_tracks(
     first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
     seen = history_mask.any(dim=2)  # (B, N)
     category = torch.gather(history[..., CATEGORY], 2, last[..., None])[..., 0]  # (B, N)
-    kind = torch.where(seen, _kind(category.round()), 0)
-    span = (last - first).clamp(min=1)[..., None]
-    velocity = torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
+    kind = _kind(category.round())  # only read for seen agents (``new``, ``vanished``)
+    velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
 
     # Pairs (new i, vanished j): j carried over the frames from its last to i's first.
     gap = first[:, :, None] - last[:, None, :]  # (B, N, N)
