@@ -72,6 +72,7 @@ from s2t_gym.data.scenes import (
 from s2t_gym.predictors.frames import (
     agent_frame,
     first_and_last_observed,
+    mean_velocity,
     to_agent,
     to_scene,
     turn_headings,
@@ -142,19 +143,6 @@ def displacement_features(history: torch.Tensor, history_mask: torch.Tensor) -> 
     both = (history_mask[:, :, 1:] & history_mask[:, :, :-1]).unsqueeze(-1)  # (B, N, T-1, 1)
     step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
     return torch.cat([torch.zeros_like(step[:, :, :1]), step], dim=2)  # (B, N, T, 2)
-
-
-def last_position_and_velocity(
-    history: torch.Tensor, history_mask: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, N, T, F), (B, N, T) bool -> last observed x, y and mean velocity, (B, N, 2) each.
-
-    The velocity is constant velocity's: (last - first observed position) / frames between
-    them, zero for an agent seen once.
-    """
-    first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
-    span = (last - first).clamp(min=1).unsqueeze(-1).to(history.dtype)  # (B, N, 1)
-    return last_xy, (last_xy - first_xy) / span
 
 
 def neighbour_graph(
@@ -416,7 +404,8 @@ class Grip(nn.Module):
                 graph = fixed * importance  # (B, K, N, N)
             x = block(x, graph, mask)  # (B, N, T, C)
 
-        last_xy, velocity = last_position_and_velocity(history, history_mask)  # (B, N, 2) x2
+        first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
+        velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
         # Decode only agents present at the last frame, the ones scored (as published).
         displacement = step[present]  # (R, T, 2)
         start = velocity[present] if self.config.start_at_cv else displacement[:, -1]  # (R, 2)
