@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -38,17 +40,10 @@ CARS = ((SMALL_VEHICLE, (0.0, 0.0), (3.0, 0.0)), (SMALL_VEHICLE, (5.0, 9.0), (0.
 
 def test_a_missing_frame_reads_as_an_interval_twice_as_long() -> None:
     history, mask = scene(*CARS, (PEDESTRIAN, (2.0, 2.0), (0.1, 0.1)))
-    length, estimated = frame_intervals(history[..., :2], mask)
+    log_length, estimated = frame_intervals(history[..., :2], mask)
     assert estimated.tolist() == [True]
-    assert length.tolist() == [[1.0, 1.0, 2.0, 1.0, 1.0]]
-
-
-def test_small_swings_of_the_steps_read_as_typical_intervals() -> None:
-    history, mask = scene(*CARS)
-    history[0, :2, 4, :2] += torch.tensor([[0.6, 0.0], [0.0, -0.4]])  # 1.2 x, then 0.8 x
-    length, estimated = frame_intervals(history[..., :2], mask)
-    assert estimated.tolist() == [True]
-    assert length.tolist() == [[1.0, 1.0, 2.0, 1.0, 1.0]]
+    expected = torch.tensor([[0.0, 0.0, math.log(2.0), 0.0, 0.0]])
+    torch.testing.assert_close(log_length, expected, atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize(
@@ -61,9 +56,9 @@ def test_small_swings_of_the_steps_read_as_typical_intervals() -> None:
 )
 def test_scenes_without_two_movers_read_every_interval_as_typical(agents) -> None:
     history, mask = scene(*agents)
-    length, estimated = frame_intervals(history[..., :2], mask)
+    log_length, estimated = frame_intervals(history[..., :2], mask)
     assert estimated.tolist() == [False]
-    assert torch.equal(length, torch.ones(1, 5))
+    assert torch.equal(log_length, torch.zeros(1, 5))
 
 
 def test_agents_not_seen_in_every_frame_are_not_clocks() -> None:
@@ -93,18 +88,18 @@ def test_the_untrained_model_extrapolates_per_typical_interval() -> None:
 
 
 def test_real_missing_frames_move_back_one_interval_a_window(data_dir) -> None:
-    """On real windows (one file, a window starting at every frame) most intervals are as
-    recorded, some scenes miss frames, and a long interval found in one window is found
-    again one interval earlier in the next: an event of the recording, not noise."""
+    """On real windows (one file, a window starting at every frame) some scenes miss a
+    frame, and the long interval found in one window is found again one interval earlier
+    in the next: it is an event of the recording, not noise of the estimate."""
     windows = load_windows(select_files(data_dir, ["result_9048_1_frame.txt"]))
-    length, estimated = frame_intervals(
+    log_length, estimated = frame_intervals(
         torch.from_numpy(windows.history[..., :2]), torch.from_numpy(windows.history_mask)
     )
-    assert np.isfinite(length.numpy()).all() and estimated.float().mean() > 0.5
-    assert (length[estimated] == 1).float().mean() > 0.6  # most intervals as recorded
-    missing = (length >= 2) & estimated[:, None]  # (W, 5)
-    assert missing.any(dim=1).float().mean() > 0.05
+    length = log_length.exp()
+    assert np.isfinite(log_length.numpy()).all() and estimated.float().mean() > 0.5
+    missing = (length > 1.7) & (length < 2.3) & estimated[:, None]  # (W, 5)
+    assert 0.05 < missing.any(dim=1).float().mean() < 0.8
     both = estimated[:-1] & estimated[1:]
     later = missing[:-1, 1:] & both[:, None]  # a long interval 1 to 4 in window w
-    found_again = length[1:, :-1][later] >= 2  # the same interval in window w + 1
+    found_again = length[1:, :-1][later] > 1.5  # the same interval in window w + 1
     assert later.sum() >= 5 and found_again.float().mean() > 0.8

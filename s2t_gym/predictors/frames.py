@@ -6,6 +6,8 @@ in every direction. M agents; vectors carry their x, y in the last axis.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -111,17 +113,16 @@ def frame_intervals(
     min_step: float = 1.0,
     min_agents: int = 2,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, T-1) length of each interval between history frames in whole typical intervals
-    (1; 2 where the recording misses a frame, up to 4), and (B,) bool: estimated.
+    """(B, T-1) log length of each interval between history frames, against the scene's
+    median interval, and (B,) bool: estimated.
 
-    ApolloScape's recordings miss frames: within a scene, every moving agent's step is
-    then about twice as long at once. A velocity read off such a step is twice too fast,
-    and constant velocity over 5 steps that took 6 intervals is 6/5 too fast. Each
-    interval's length is estimated from the agents seen in every frame that moved more than
+    ApolloScape's frames are not evenly 0.5 s apart: within a scene, every moving agent's
+    step grows or shrinks together. So a velocity read off one step is off by its interval's
+    length, and a longer step may be a longer interval, not a faster agent. Each interval's
+    length is estimated from the agents seen in every frame that moved more than
     ``min_step`` metres in each interval: the median over them of log(step / their mean
-    step), against its median over the intervals, rounded to a whole number of intervals
-    (the smaller swings of the steps' lengths are not told apart from the agents' own).
-    Scenes with fewer than ``min_agents`` such agents read 1 everywhere and not estimated.
+    step), less its mean over the intervals. Scenes with fewer than ``min_agents`` such
+    agents read 0 (every interval nominal) and not estimated.
 
     Args: (B, N, T, 2) positions, (B, N, T) bool observed.
     """
@@ -130,6 +131,7 @@ def frame_intervals(
     ratio = torch.log(steps.clamp(min=1e-6) / steps.mean(dim=2, keepdim=True).clamp(min=1e-6))
     log_length = ratio.masked_fill(~moving[..., None], torch.nan).nanmedian(dim=1).values
     estimated = moving.sum(dim=1) >= min_agents  # (B,)
-    typical = log_length.nanmedian(dim=1, keepdim=True).values  # (B, 1)
-    length = (log_length - typical).exp().round().clamp(1.0, 4.0)  # (B, T-1); NaN if not
-    return torch.where(estimated[:, None], length, 1.0), estimated
+    centred = log_length - log_length.nanmedian(dim=1, keepdim=True).values  # (B, T-1)
+    # Outside half to four typical intervals an estimate is noise, not a missing frame.
+    centred = centred.clamp(-math.log(2.0), math.log(4.0))
+    return torch.where(estimated[:, None], centred, 0.0), estimated

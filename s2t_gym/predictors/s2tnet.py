@@ -24,10 +24,10 @@ Departures from the public implementation, each for a reason:
 * a tracker that loses an agent and finds it again gives it a new object id; with
   ``join_tracks`` the model first joins such broken tracks (``tracks.join_tracks``), so
   that the found agent has its past, and a velocity;
-* the recordings miss frames, so some steps took twice the time; with ``frame_timing``
-  the missing frames are found from the agents that moved (``frames.frame_intervals``)
-  and every velocity is read per typical interval, so that a doubled step is not read as
-  speeding up;
+* the recording's frames are unevenly spaced in time, alike for every agent of a scene;
+  with ``frame_timing`` the encoder reads each interval's length, estimated from the
+  agents that moved (``frames.frame_intervals``), so that a longer step in a longer
+  interval is not read as speeding up;
 * the encoder runs once; decoding is causal in training and inference alike. Inference
   decodes one position at a time from per-layer caches; training feeds the decoder its own
   detached rollout (teacher forcing learns to copy the previous true step and drifts at
@@ -110,9 +110,8 @@ class S2TNetConfig:
     """Radius (m) within which a track broken by a new object id is joined again
     (``tracks.join_tracks``) before anything else reads the history; 0: never."""
     frame_timing: bool = False
-    """Read velocities per typical interval, not per frame, where the recording missed a
-    frame (``frames.frame_intervals``), and give the encoder the frames missing before each
-    frame and whether they could be estimated."""
+    """Give the encoder each history interval's length against the scene's mean
+    (``frames.frame_intervals``) and whether it could be estimated, at every frame."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
@@ -188,15 +187,16 @@ def history_features(
 
 
 def timing_features(
-    intervals: torch.Tensor, estimated: torch.Tensor, history_mask: torch.Tensor
+    log_length: torch.Tensor, estimated: torch.Tensor, history_mask: torch.Tensor
 ) -> torch.Tensor:
     """``frames.frame_intervals``' (B, T-1), (B,) and (B, N, T) observed -> (B, N, T, 2): at
-    each frame, the frames missing just before it (0 at the first frame), and whether the
-    scene's intervals were estimated; zero where unobserved."""
-    missing = F.pad(intervals - 1.0, (1, 0))  # (B, T)
-    flag = estimated[:, None].to(intervals.dtype).expand_as(missing)  # (B, T)
-    per_frame = torch.stack([missing, flag], dim=-1)[:, None]  # (B, 1, T, 2)
-    return per_frame * history_mask.to(intervals.dtype)[..., None]  # (B, N, T, 2)
+    each frame, the log length of the interval that ends there (0 at the first frame),
+    scaled by its spread of about 0.2, and whether the scene's intervals were estimated;
+    zero where unobserved."""
+    ending = F.pad(log_length / 0.2, (1, 0)).clamp(-10, 10)  # (B, T)
+    flag = estimated[:, None].to(log_length.dtype).expand_as(ending)  # (B, T)
+    per_frame = torch.stack([ending, flag], dim=-1)[:, None]  # (B, 1, T, 2)
+    return per_frame * history_mask.to(log_length.dtype)[..., None]  # (B, N, T, 2)
 
 
 def constant_velocity(
@@ -555,7 +555,7 @@ class S2TNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Encoder output (M, T, C) and observed-frame mask (M, 1, 1, T) of agents ``index``,
         whose frames have x ``axis`` (M, 2); ``timing``: ``frames.frame_intervals``' output."""
-        intervals = None if timing is None else timing[0]  # (B, T-1)
+        intervals = None if timing is None else timing[0].exp()  # (B, T-1)
         features = history_features(history, history_mask, self.config, intervals)
         if timing is not None:
             features = torch.cat([features, timing_features(*timing, history_mask)], dim=-1)
@@ -662,7 +662,7 @@ class S2TNet(nn.Module):
         if self.config.frame_timing:
             # Velocities per typical interval, not per frame: a missing frame doubles a step.
             timing = frame_intervals(history[..., :2], history_mask)  # (B, T-1), (B,)
-            _, velocity, _ = constant_velocity(history, history_mask, timing[0])
+            _, velocity, _ = constant_velocity(history, history_mask, timing[0].exp())
         index = history_mask[:, :, -1].nonzero(as_tuple=True)  # agents to predict: (M,), (M,)
         if index[0].numel() == 0:
             return baseline
@@ -677,7 +677,7 @@ class S2TNet(nn.Module):
         # The first decoder input is the last observed step (CV where that is unknown).
         last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
         if timing is not None:
-            last_step = last_step / timing[0][index[0], -1:]
+            last_step = last_step / timing[0][index[0], -1:].exp()
         first = torch.where(history_mask[index][:, -2:-1], last_step, cv)  # (M, 2)
         detached = self.training and self.config.decoder_training == "detached"
         # The detached rollout runs without dropout, as the decoder's inputs will at test time,
