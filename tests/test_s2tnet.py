@@ -37,13 +37,11 @@ ABLATIONS = {
     "6 coordinates only": {"features": "coordinates"},
     "7 15 m neighbours": {"neighbour_radius": 15.0},
 }
-# The steps before the network that rewrite its inputs: none, turned headings, joined tracks,
-# velocities per typical interval.
+# The steps before the network that rewrite its inputs: none, turned headings, joined tracks.
 INPUT_STEPS = {
     "headings": {},
     "turned-headings": {"heading_offset": True},
     "joined-tracks": {"heading_offset": True, "join_tracks": 2.0},
-    "frame-timing": {"heading_offset": True, "join_tracks": 2.0, "frame_timing": True},
 }
 
 

@@ -6,10 +6,7 @@ in every direction. M agents; vectors carry their x, y in the last axis.
 
 from __future__ import annotations
 
-import math
-
 import torch
-import torch.nn.functional as F
 
 from s2t_gym.data.scenes import HEADING
 
@@ -51,23 +48,11 @@ def first_and_last_observed(
 
 
 def mean_velocity(
-    first: torch.Tensor,
-    last: torch.Tensor,
-    first_xy: torch.Tensor,
-    last_xy: torch.Tensor,
-    intervals: torch.Tensor | None = None,
+    first: torch.Tensor, last: torch.Tensor, first_xy: torch.Tensor, last_xy: torch.Tensor
 ) -> torch.Tensor:
     """(B, N, 2) constant velocity's velocity from ``first_and_last_observed``'s outputs:
-    (last - first observed position) / frames between them; zero for an agent seen once.
-
-    ``intervals`` (B, T-1), the length of each interval between frames in typical intervals
-    (``frame_intervals``), makes it per typical interval: / the time between them.
-    """
-    if intervals is None:
-        span = (last - first).clamp(min=1)[..., None].to(last_xy.dtype)
-    else:
-        times = F.pad(intervals.cumsum(dim=1), (1, 0))  # (B, T): time of each frame
-        span = (times.gather(1, last) - times.gather(1, first)).clamp(min=1e-3)[..., None]
+    (last - first observed position) / frames between them; zero for an agent seen once."""
+    span = (last - first).clamp(min=1)[..., None]
     return torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
 
 
@@ -105,33 +90,3 @@ def turn_headings(history: torch.Tensor, history_mask: torch.Tensor) -> torch.Te
     offset = heading_offset(history[..., :2], heading, history_mask)  # (B,)
     turned = (heading + offset[:, None, None])[..., None]
     return torch.cat([history[..., :HEADING], turned, history[..., HEADING + 1 :]], dim=-1)
-
-
-def frame_intervals(
-    history_xy: torch.Tensor,
-    history_mask: torch.Tensor,
-    min_step: float = 1.0,
-    min_agents: int = 2,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, T-1) log length of each interval between history frames, against the scene's
-    median interval, and (B,) bool: estimated.
-
-    ApolloScape's frames are not evenly 0.5 s apart: within a scene, every moving agent's
-    step grows or shrinks together. So a velocity read off one step is off by its interval's
-    length, and a longer step may be a longer interval, not a faster agent. Each interval's
-    length is estimated from the agents seen in every frame that moved more than
-    ``min_step`` metres in each interval: the median over them of log(step / their mean
-    step), less its mean over the intervals. Scenes with fewer than ``min_agents`` such
-    agents read 0 (every interval nominal) and not estimated.
-
-    Args: (B, N, T, 2) positions, (B, N, T) bool observed.
-    """
-    steps = (history_xy[:, :, 1:] - history_xy[:, :, :-1]).norm(dim=-1)  # (B, N, T-1)
-    moving = history_mask.all(dim=2) & (steps > min_step).all(dim=2)  # (B, N)
-    ratio = torch.log(steps.clamp(min=1e-6) / steps.mean(dim=2, keepdim=True).clamp(min=1e-6))
-    log_length = ratio.masked_fill(~moving[..., None], torch.nan).nanmedian(dim=1).values
-    estimated = moving.sum(dim=1) >= min_agents  # (B,)
-    centred = log_length - log_length.nanmedian(dim=1, keepdim=True).values  # (B, T-1)
-    # Outside half to four typical intervals an estimate is noise, not a missing frame.
-    centred = centred.clamp(-math.log(2.0), math.log(4.0))
-    return torch.where(estimated[:, None], centred, 0.0), estimated

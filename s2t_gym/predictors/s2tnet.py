@@ -24,10 +24,6 @@ Departures from the public implementation, each for a reason:
 * a tracker that loses an agent and finds it again gives it a new object id; with
   ``join_tracks`` the model first joins such broken tracks (``tracks.join_tracks``), so
   that the found agent has its past, and a velocity;
-* the recording's frames are unevenly spaced in time, alike for every agent of a scene;
-  with ``frame_timing`` the encoder reads each interval's length, estimated from the
-  agents that moved (``frames.frame_intervals``), so that a longer step in a longer
-  interval is not read as speeding up;
 * the encoder runs once; decoding is causal in training and inference alike. Inference
   decodes one position at a time from per-layer caches; training feeds the decoder its own
   detached rollout (teacher forcing learns to copy the previous true step and drifts at
@@ -55,7 +51,6 @@ from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, 
 from s2t_gym.predictors.frames import (
     agent_frame,
     first_and_last_observed,
-    frame_intervals,
     mean_velocity,
     to_agent,
     to_scene,
@@ -109,9 +104,6 @@ class S2TNetConfig:
     join_tracks: float = 0.0
     """Radius (m) within which a track broken by a new object id is joined again
     (``tracks.join_tracks``) before anything else reads the history; 0: never."""
-    frame_timing: bool = False
-    """Give the encoder each history interval's length against the scene's mean
-    (``frames.frame_intervals``) and whether it could be estimated, at every frame."""
     decoder_training: str = "detached"
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
@@ -133,8 +125,7 @@ class S2TNetConfig:
 
     @property
     def num_features(self) -> int:
-        own = 5 if self.features == "coordinates" else 5 + 4 + NUM_CATEGORIES
-        return own + 2 if self.frame_timing else own
+        return 5 if self.features == "coordinates" else 5 + 4 + NUM_CATEGORIES
 
 
 def sinusoid_encoding(length: int, channels: int) -> torch.Tensor:
@@ -150,23 +141,17 @@ def sinusoid_encoding(length: int, channels: int) -> torch.Tensor:
 
 
 def history_features(
-    history: torch.Tensor,
-    history_mask: torch.Tensor,
-    config: S2TNetConfig,
-    intervals: torch.Tensor | None = None,
+    history: torch.Tensor, history_mask: torch.Tensor, config: S2TNetConfig
 ) -> torch.Tensor:
     """(B, N, T, 6), (B, N, T) -> (B, N, T, F) scaled input features, zero where unobserved.
 
-    Per frame: x, y, velocity (step from the previous frame, zero when either is missing;
-    per typical interval where ``intervals`` (B, T-1) gives each one's length in them),
+    Per frame: x, y, velocity (step from the previous frame, zero when either is missing),
     observed flag; with "all" also length, width, cos/sin heading and the category one-hot.
     """
     observed = history_mask.to(history.dtype)[..., None]  # (B, N, T, 1)
     xy = history[..., :2]
     both = (history_mask[:, :, 1:] & history_mask[:, :, :-1])[..., None]
     step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
-    if intervals is not None:
-        step = step / intervals[:, None, :, None]
     velocity = F.pad(step, (0, 0, 1, 0))  # (B, N, T, 2)
     # Clamp: a few tracking glitches jump tens of metres in one frame.
     parts = [
@@ -186,30 +171,16 @@ def history_features(
     return torch.cat(parts, dim=-1) * observed
 
 
-def timing_features(
-    log_length: torch.Tensor, estimated: torch.Tensor, history_mask: torch.Tensor
-) -> torch.Tensor:
-    """``frames.frame_intervals``' (B, T-1), (B,) and (B, N, T) observed -> (B, N, T, 2): at
-    each frame, the log length of the interval that ends there (0 at the first frame),
-    scaled by its spread of about 0.2, and whether the scene's intervals were estimated;
-    zero where unobserved."""
-    ending = F.pad(log_length / 0.2, (1, 0)).clamp(-10, 10)  # (B, T)
-    flag = estimated[:, None].to(log_length.dtype).expand_as(ending)  # (B, T)
-    per_frame = torch.stack([ending, flag], dim=-1)[:, None]  # (B, 1, T, 2)
-    return per_frame * history_mask.to(log_length.dtype)[..., None]  # (B, N, T, 2)
-
-
 def constant_velocity(
-    history: torch.Tensor, history_mask: torch.Tensor, intervals: torch.Tensor | None = None
+    history: torch.Tensor, history_mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Constant velocity as ``ConstantVelocity``: (B, N, 6, 2) future, (B, N, 2) velocity, last xy.
 
-    The velocity is (last - first observed position) / frames between them (/ the time
-    between them, in typical intervals, where ``intervals`` gives each one's length).
+    The velocity is (last - first observed position) / frames between them.
     """
     seen = history_mask.any(dim=2)  # (B, N)
     first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
-    velocity = mean_velocity(first, last, first_xy, last_xy, intervals)  # (B, N, 2)
+    velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
     ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(
         1, FUTURE_STEPS + 1, device=history.device
     )  # (B, N, 6)
@@ -551,15 +522,10 @@ class S2TNet(nn.Module):
         history_mask: torch.Tensor,
         index: tuple[torch.Tensor, ...],
         axis: torch.Tensor,
-        timing: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Encoder output (M, T, C) and observed-frame mask (M, 1, 1, T) of agents ``index``,
-        whose frames have x ``axis`` (M, 2); ``timing``: ``frames.frame_intervals``' output."""
-        intervals = None if timing is None else timing[0].exp()  # (B, T-1)
-        features = history_features(history, history_mask, self.config, intervals)
-        if timing is not None:
-            features = torch.cat([features, timing_features(*timing, history_mask)], dim=-1)
-        x = self.embedding(features)  # (B, N, T, F) -> (B, N, T, C)
+        whose frames have x ``axis`` (M, 2)."""
+        x = self.embedding(history_features(history, history_mask, self.config))  # (B, N, T, C)
         x = self.dropout(x + self.positional[:HISTORY_STEPS])
         if len(self.spatio_temporal):
             # As an additive mask (0 or -inf), converted once rather than in every layer.
@@ -576,7 +542,6 @@ class S2TNet(nn.Module):
                 history[index][:, None],
                 history_mask[index][:, None],
                 dataclasses.replace(self.config, features="coordinates"),
-                None if intervals is None else intervals[index[0]],
             )
             own = own[:, 0]  # (M, T, 5): x, y, velocity, observed; made relative below
             last = own[:, -1:, :2]
@@ -658,11 +623,6 @@ class S2TNet(nn.Module):
             _, velocity, last_xy = constant_velocity(history, history_mask)
         if self.config.heading_offset:
             history = turn_headings(history, history_mask)
-        timing = None
-        if self.config.frame_timing:
-            # Velocities per typical interval, not per frame: a missing frame doubles a step.
-            timing = frame_intervals(history[..., :2], history_mask)  # (B, T-1), (B,)
-            _, velocity, _ = constant_velocity(history, history_mask, timing[0].exp())
         index = history_mask[:, :, -1].nonzero(as_tuple=True)  # agents to predict: (M,), (M,)
         if index[0].numel() == 0:
             return baseline
@@ -672,12 +632,10 @@ class S2TNet(nn.Module):
         else:
             axis = torch.zeros_like(cv)
             axis[:, 0] = 1.0
-        memory, key_mask = self.encode(history, history_mask, index, axis, timing)
+        memory, key_mask = self.encode(history, history_mask, index, axis)
         base = cv if self.config.residual_to_cv else torch.zeros_like(cv)
         # The first decoder input is the last observed step (CV where that is unknown).
         last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
-        if timing is not None:
-            last_step = last_step / timing[0][index[0], -1:].exp()
         first = torch.where(history_mask[index][:, -2:-1], last_step, cv)  # (M, 2)
         detached = self.training and self.config.decoder_training == "detached"
         # The detached rollout runs without dropout, as the decoder's inputs will at test time,
