@@ -40,7 +40,6 @@ _HELP = {
     "rotation_jitter": "degrees: with --rotation-step, a further random turn within +-this",
     "agent_dropout": "share of agents removed from each training scene at random",
     "backwards": "also train on every file played backwards in time and mirrored",
-    "edge_windows": "also train on the windows that run over either end of a file",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",
     "schedule": "noam (warm-up, then 1/sqrt(step)) or constant (--lr)",
@@ -224,7 +223,7 @@ def run_train(args: argparse.Namespace) -> int:
         train_paths = [p for p in train_files(args.data_dir) if p.name not in held]
     else:
         train_paths = select_files(args.data_dir, args.train_files)
-    train_windows = load_windows(train_paths, backwards=config.backwards, edges=config.edge_windows)
+    train_windows = load_windows(train_paths, backwards=config.backwards)
     logger.info(
         "training on %d files (%d windows%s), validating on %d",
         len(train_paths),

@@ -74,8 +74,6 @@ class TrainConfig:
     each agent among changing neighbours; 0: none (and nothing drawn)."""
     backwards: bool = False
     """Train on every file played backwards and mirrored too (``played_backwards``)."""
-    edge_windows: bool = False
-    """Train on the windows over the ends of each file too (``make_windows(edges=True)``)."""
     warmup: int = 5000
     lr_scale: float = 1.0
     schedule: str = "noam"

@@ -124,31 +124,6 @@ def test_windows_lose_no_row(data_dir: Path, raw_tables: dict[str, np.ndarray], 
     assert (batch.agent_id[padding] == -1).all() and (batch.history[padding] == 0).all()
 
 
-@pytest.mark.parametrize("name", SAMPLE_FILES)
-def test_edge_windows_run_over_both_ends_of_a_file(data_dir: Path, name: str) -> None:
-    sequence = read_sequence(data_dir / "prediction_train" / name)
-    inner, both = make_windows(sequence), make_windows(sequence, edges=True)
-    first, last = sequence.frame_id.min(), sequence.frame_id.max()
-    assert both.batch_size == inner.batch_size + 9
-    extra = np.isin(both.frame_id[:, 0], inner.frame_id[:, 0], invert=True)
-    assert extra.sum() == 9
-    # The inner windows are cut alike (same agents in the same slots).
-    width = inner.history_mask.shape[1]
-    np.testing.assert_array_equal(both.history_mask[~extra][:, :width], inner.history_mask)
-    np.testing.assert_array_equal(both.future_mask[~extra][:, :width], inner.future_mask)
-    outside = (both.frame_id < first) | (both.frame_id > last)  # (W, 12)
-    assert (outside.any(axis=1) == extra).all()
-    observed = np.concatenate([both.history_mask, both.future_mask], axis=2).any(axis=1)
-    assert not observed[outside].any()
-    # Each edge window keeps its last two history frames and its first future frame inside.
-    assert not outside[:, HISTORY_STEPS - 2 : HISTORY_STEPS + 1].any()
-    assert observed[extra][:, HISTORY_STEPS - 1].all()
-    assert both.future_mask[extra].any(axis=(1, 2)).all()
-    assert both.future_mask.shape[1:] == (both.history_mask.shape[1], 6)
-    edged = load_windows([data_dir / "prediction_train" / name], backwards=True, edges=True)
-    assert edged.batch_size == 2 * both.batch_size
-
-
 def test_offset_centres_the_last_history_frame(data_dir: Path) -> None:
     batch = load_windows(select_files(data_dir, SAMPLE_FILES))
     considered = batch.considered

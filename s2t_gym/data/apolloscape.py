@@ -325,21 +325,16 @@ def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> S
     )
 
 
-def make_windows(sequence: Sequence, stride: int = 1, edges: bool = False) -> SceneBatch:
+def make_windows(sequence: Sequence, stride: int = 1) -> SceneBatch:
     """Every window of 6 history + 6 future consecutive frames, starting every ``stride`` frames.
 
     Windows are cut over the file's frame-id range, so every window has all twelve frames;
-    a file shorter than twelve frames gives an empty batch. ``edges`` (for training) adds the
-    windows that run over either end of the file while keeping its last two history frames
-    and its first future frame inside it: 9 more per file, their outside frames unobserved.
+    a file shorter than twelve frames gives an empty batch.
     """
     if stride < 1:
         raise ValueError(f"stride must be a positive integer, got {stride}")
     first, last = int(sequence.frame_id.min()), int(sequence.frame_id.max())
-    if edges:
-        starts = np.arange(first - (HISTORY_STEPS - 2), last - HISTORY_STEPS + 1, stride)
-    else:
-        starts = np.arange(first, last - WINDOW_STEPS + 2, stride)
+    starts = np.arange(first, last - WINDOW_STEPS + 2, stride)
     frames = starts[:, None] + np.arange(WINDOW_STEPS)[None, :]
     if frames.size == 0:
         return SceneBatch.empty()
@@ -387,19 +382,15 @@ def played_backwards(sequence: Sequence) -> Sequence:
 
 
 def load_windows(
-    files: Iterable[str | os.PathLike[str]],
-    stride: int = 1,
-    backwards: bool = False,
-    edges: bool = False,
+    files: Iterable[str | os.PathLike[str]], stride: int = 1, backwards: bool = False
 ) -> SceneBatch:
     """Read, validate and window several sequence files into one batch.
 
-    ``backwards``: also every window of each file ``played_backwards`` (twice the windows);
-    ``edges``: also the windows over the ends of each file (``make_windows``).
+    ``backwards``: also every window of each file ``played_backwards`` (twice the windows).
     """
     sequences = [read_sequence(f) for f in files]
     if backwards:
         sequences += [played_backwards(s) for s in sequences]
-    batches = [make_windows(s, stride, edges) for s in sequences]
+    batches = [make_windows(s, stride) for s in sequences]
     batches = [b for b in batches if b.batch_size] or [SceneBatch.empty()]
     return SceneBatch.concatenate(batches)
