@@ -39,7 +39,6 @@ _HELP = {
     "directions); 0: any angle",
     "rotation_jitter": "degrees: with --rotation-step, a further random turn within +-this",
     "agent_dropout": "share of agents removed from each training scene at random",
-    "history_noise": "metres: Gaussian noise on every observed history position of training scenes",
     "backwards": "also train on every file played backwards in time and mirrored",
     "warmup": "Noam warm-up steps",
     "lr_scale": "factor on the Noam learning rate",

@@ -72,9 +72,6 @@ class TrainConfig:
     agent_dropout: float = 0.0
     """Share of the agents removed from each training scene at random, so the model sees
     each agent among changing neighbours; 0: none (and nothing drawn)."""
-    history_noise: float = 0.0
-    """Metres: standard deviation of Gaussian noise added to each observed history position
-    (x and y alike) of every training scene, the future left as recorded; 0: none."""
     backwards: bool = False
     """Train on every file played backwards and mirrored too (``played_backwards``)."""
     warmup: int = 5000
@@ -143,10 +140,6 @@ class TrainConfig:
         if not 0.0 <= self.agent_dropout < 1.0:
             raise ValueError(
                 f"TrainConfig.agent_dropout: expected a share in [0, 1), got {self.agent_dropout}"
-            )
-        if not self.history_noise >= 0.0:
-            raise ValueError(
-                f"TrainConfig.history_noise: expected metres >= 0, got {self.history_noise}"
             )
         for name in ("steps", "batch_size", "warmup", "val_every", "checkpoint_every"):
             if getattr(self, name) < 1:
@@ -368,20 +361,6 @@ def drop_agents(
     return out
 
 
-def jitter_history(
-    batch: dict[str, torch.Tensor], generator: torch.Generator, metres: float
-) -> dict[str, torch.Tensor]:
-    """Add Gaussian noise of ``metres`` to every observed history x and y (headings, sizes
-    and the future unchanged), so the model cannot read a track's wobble as its motion."""
-    history, observed = batch["history"], batch["history_mask"]
-    noise = torch.randn(*history.shape[:3], 2, generator=generator) * metres  # (B, N, T, 2)
-    out = dict(batch)
-    out["history"] = torch.cat(
-        [history[..., :2] + noise * observed[..., None], history[..., 2:]], dim=-1
-    )
-    return out
-
-
 SELECTION_KEY = "weighted_ADE"
 """Validation key that picks the best checkpoint: WSADE renormalised over present categories."""
 
@@ -575,8 +554,6 @@ def train(
             batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
         if config.agent_dropout:
             batch = drop_agents(batch, generator, config.agent_dropout)
-        if config.history_noise:
-            batch = jitter_history(batch, generator, config.history_noise)
         batch = {k: v.to(device) for k, v in batch.items()}
         for group in optimizer.param_groups:
             group["lr"] = noam_rate(step, config, d_model)

@@ -28,7 +28,6 @@ from s2t_gym.training import (
     augment,
     category_weights,
     drop_agents,
-    jitter_history,
     noam_rate,
     train,
     trajectory_loss,
@@ -182,22 +181,6 @@ def test_dropped_agents_become_padding_the_others_do_not_see(windows):
     torch.testing.assert_close(filled[kept], clean[kept])
     with pytest.raises(ValueError, match="agent_dropout"):
         TrainConfig(agent_dropout=1.0)
-
-
-def test_history_noise_moves_observed_positions_only(windows):
-    batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
-    jittered = jitter_history(batch, torch.Generator().manual_seed(0), metres=0.1)
-    observed = batch["history_mask"]
-    moved = jittered["history"][..., :2] - batch["history"][..., :2]
-    assert 0.09 < float(moved[observed].std()) < 0.11 and abs(float(moved[observed].mean())) < 0.01
-    assert not moved[~observed].any()
-    torch.testing.assert_close(jittered["history"][..., 2:], batch["history"][..., 2:])
-    for key in batch.keys() - {"history"}:
-        assert torch.equal(jittered[key], batch[key]), key
-    again = jitter_history(batch, torch.Generator().manual_seed(0), metres=0.1)
-    assert torch.equal(again["history"], jittered["history"])
-    with pytest.raises(ValueError, match="history_noise"):
-        TrainConfig(history_noise=-0.1)
 
 
 def test_training_removes_agents_when_asked(tmp_path, windows):
