@@ -63,9 +63,6 @@ class TrainConfig:
     target: str = "positions"
     """Loss on future "positions" or per-step "displacements"."""
     category_weights: bool = True
-    category_weight_power: float = 1.0
-    """With ``category_weights``: each type's weight raised to this power (1: the metric's
-    weight over the type's share; between 0 and 1, milder)."""
     rotate: bool = True
     rotation_step: float = 0.0
     """Degrees; > 0: turn scenes by random multiples of it only (90 keeps a street grid's
@@ -280,9 +277,8 @@ class WindowSet:
         return [out[i] for i in shuffled]
 
 
-def category_weights(windows: SceneBatch, power: float = 1.0) -> torch.Tensor:
-    """(6,) loss weight per object type: (metric weight / frequency) ** ``power``, mean 1 over
-    scored points."""
+def category_weights(windows: SceneBatch) -> torch.Tensor:
+    """(6,) loss weight per object type: metric weight / frequency, mean 1 over scored points."""
     scored = windows.future_mask & windows.considered[:, :, None]
     types = windows.future_category[scored]
     counts = np.bincount(types, minlength=6).astype(np.float64)
@@ -290,7 +286,7 @@ def category_weights(windows: SceneBatch, power: float = 1.0) -> torch.Tensor:
     weights = np.zeros(6)
     for t, c in _METRIC_CATEGORY.items():
         if share[c]:
-            weights[t] = (CATEGORY_WEIGHTS[c] / share[c]) ** power
+            weights[t] = CATEGORY_WEIGHTS[c] / share[c]
     weights *= counts.sum() / max((weights * counts).sum(), 1e-12)
     return torch.tensor(weights, dtype=torch.float32)
 
@@ -491,11 +487,7 @@ def train(
     data = WindowSet(train_windows)
     train_files = sorted({Path(str(source)).name for source in train_windows.source})
     validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
-    weights = (
-        category_weights(data.windows, config.category_weight_power).to(device)
-        if config.category_weights
-        else None
-    )
+    weights = category_weights(data.windows).to(device) if config.category_weights else None
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
         raise ValueError(f"{data.size} training windows are too few for {world} x batch size")

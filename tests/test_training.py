@@ -205,14 +205,6 @@ def test_category_weights_follow_the_metric(windows):
     share_p = float(weights[3] * (types == 3).sum())
     share_v = float(weights[1] * (types == 1).sum() + weights[2] * (types == 2).sum())
     assert math.isclose(share_p / share_v, 0.58 / 0.20, rel_tol=1e-4)
-    # A power between 0 and 1 tempers the ratio of two types' weights by that power.
-    milder = category_weights(windows, power=0.5)
-    assert milder[5] == 0 and milder[0] == 0
-    assert math.isclose(float(milder[torch.from_numpy(types)].mean()), 1.0, rel_tol=1e-5)
-    ratio = float(weights[3] / weights[1])
-    assert math.isclose(float(milder[3] / milder[1]), ratio**0.5, rel_tol=1e-4)
-    alike = category_weights(windows, power=0.0)[1:5]
-    assert torch.allclose(alike, alike[0].expand(4))
 
 
 @pytest.mark.parametrize("target", ["positions", "displacements"])
