@@ -1,15 +1,17 @@
-"""Atomic file writes: a reader never sees a half-written results or submission file."""
+"""Atomic file writes: a reader never sees a half-written results, submission or checkpoint file."""
 
 from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``.
+def replace_atomically(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
+    """Have ``write`` fill a temporary file in ``path``'s folder, then rename it to ``path``.
 
+    On any error the temporary file is removed and ``path`` keeps its old content.
     Raises FileNotFoundError naming the folder when it does not exist.
     """
     path = Path(path)
@@ -17,16 +19,21 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     if not folder.is_dir():
         raise FileNotFoundError(f"{path}: the folder {folder} does not exist")
     handle, temporary = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(handle)
     try:
-        with os.fdopen(handle, "w") as out:
-            out.write(text)
+        write(Path(temporary))
         # mkstemp makes the file private (0600); give it the mode a plain open() would.
         os.chmod(temporary, 0o666 & ~_umask())
         os.replace(temporary, path)
     except BaseException:
-        os.unlink(temporary)
+        Path(temporary).unlink(missing_ok=True)
         raise
     return path
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (``replace_atomically``)."""
+    return replace_atomically(path, lambda temporary: temporary.write_text(text))
 
 
 def _umask() -> int:

@@ -38,6 +38,7 @@ from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import (
     LearnedPredictor,
     config_from_dict,
+    load_checkpoint_file,
     rotate_history,
     rotate_xy,
     save_checkpoint,
@@ -453,7 +454,9 @@ def train(
     step = 0
     d_model = int(getattr(model_config, "d_model", 32))
     if resume and state_path.is_file():
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        state = load_checkpoint_file(
+            state_path, "training state to resume from", "delete it to start the run afresh"
+        )
         # Fields added to either config after a run started take their defaults there.
         saved = {**dataclasses.asdict(TrainConfig()), **state["train_config"]}
         # A run may be lengthened, or its final decay changed, where the steps already taken

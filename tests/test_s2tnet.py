@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import math
 
 import numpy as np
@@ -416,8 +417,18 @@ def test_shipped_weights_by_name(tmp_path, monkeypatch):
     # A file of that name in the working directory wins over the shipped weights.
     monkeypatch.chdir(tmp_path)
     (tmp_path / "heldout").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="cannot read the checkpoint"):
+    with pytest.raises(ValueError, match="heldout: cannot read the checkpoint: it is not a torch"):
         make_predictor("s2tnet", "heldout")
+
+
+def test_a_checkpoint_with_python_objects_is_refused_plainly(tmp_path):
+    """Only tensors and plain values are loaded; the error says so instead of torch's advice
+    to load the file unsafely."""
+    path = tmp_path / "objects.pt"
+    torch.save({"predictor": "s2tnet", "model": {}, "when": datetime.date(2026, 1, 1)}, path)
+    with pytest.raises(ValueError, match="objects.pt: .*Python objects besides tensors") as error:
+        make_predictor("s2tnet", str(path))
+    assert "weights_only" not in str(error.value)
 
 
 def test_shipped_weights_are_the_documented_recipe() -> None:

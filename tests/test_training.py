@@ -385,6 +385,17 @@ def test_resume_from_a_state_older_than_a_config_field(tmp_path, windows):
     assert resumed["step"] == 4
 
 
+def test_resume_from_a_damaged_state_names_the_file(tmp_path, windows):
+    """A state file cut short says so and how to go on, and is left as it was."""
+    out = tmp_path / "m.pt"
+    train("s2tnet", windows, None, out, TrainConfig(steps=2, **FAST), SMALL, progress=False)
+    state_path = tmp_path / "m.pt.state.pt"
+    state_path.write_bytes(state_path.read_bytes()[:1000])
+    with pytest.raises(ValueError, match=r"m\.pt\.state\.pt: .*not a torch archive.*afresh"):
+        train("s2tnet", windows, None, out, TrainConfig(steps=4, **FAST), SMALL, resume=True)
+    assert state_path.stat().st_size == 1000
+
+
 def test_only_learned_predictors_train(windows, tmp_path):
     with pytest.raises(ValueError, match="not a learned predictor"):
         train("cv", windows, None, tmp_path / "m.pt")

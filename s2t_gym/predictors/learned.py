@@ -18,8 +18,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
+import pickle
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from s2t_gym.atomic import replace_atomically
 from s2t_gym.data.scenes import HEADING, X, Y
 from s2t_gym.predictors.base import Predictor
 
@@ -57,18 +59,29 @@ def save_checkpoint(path: str | os.PathLike[str], checkpoint: dict[str, Any]) ->
     """Write a checkpoint atomically: a temporary file in the same folder, then a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
+    replace_atomically(path, lambda temporary: torch.save(checkpoint, temporary))
+
+
+def load_checkpoint_file(
+    path: str | os.PathLike[str],
+    what: str = "checkpoint",
+    remedy: str = "point at a file written by `s2t-gym train --out`",
+) -> Any:
+    """``torch.load`` a file that ``save_checkpoint`` wrote (tensors and plain values only).
+
+    Raises ValueError naming the file and what is wrong with it, never torch's own advice
+    to load untrusted objects.
+    """
     try:
-        torch.save(checkpoint, temporary)
-        # mkstemp makes the file private (0600); give it the mode a plain open() would.
-        umask = os.umask(0o022)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        if not zipfile.is_zipfile(path):
+            reason = "it is not a torch archive (another kind of file, or one cut short)"
+        elif isinstance(error, pickle.UnpicklingError):
+            reason = "it holds Python objects besides tensors and plain values"
+        else:
+            reason = f"it is damaged ({type(error).__name__}: {error})"
+        raise ValueError(f"{path}: cannot read the {what}: {reason}; {remedy}") from error
 
 
 def config_from_dict(config_class: type, values: dict[str, Any]) -> Any:
@@ -246,8 +259,4 @@ class LearnedPredictor(Predictor):
                 f"{path}: no such checkpoint file, nor shipped weights of {cls.name!r} "
                 f"(shipped: {', '.join(cls.shipped_datasets()) or 'none'})"
             )
-        try:
-            data = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:
-            raise ValueError(f"{path}: cannot read the checkpoint ({error})") from error
-        return data, str(path)
+        return load_checkpoint_file(path), str(path)
