@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import math
+import os
+import zipfile
 
 import numpy as np
 import pytest
@@ -429,6 +431,34 @@ def test_a_checkpoint_with_python_objects_is_refused_plainly(tmp_path):
     with pytest.raises(ValueError, match="objects.pt: .*Python objects besides tensors") as error:
         make_predictor("s2tnet", str(path))
     assert "weights_only" not in str(error.value)
+
+
+def test_a_zip_that_is_no_torch_archive_is_called_damaged(tmp_path):
+    path = tmp_path / "other.pt"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("notes.txt", "not a checkpoint")
+    with pytest.raises(ValueError, match=r"other\.pt: cannot read the checkpoint: it is damaged"):
+        make_predictor("s2tnet", str(path))
+
+
+def test_a_failed_checkpoint_write_keeps_the_old_file(tmp_path):
+    """save_checkpoint replaces the file whole or not at all, with a plain file's mode."""
+
+    class Unsaveable:
+        def __reduce__(self):
+            raise RuntimeError("refuses to be pickled")
+
+    path = tmp_path / "m.pt"
+    previous = os.umask(0o022)
+    try:
+        learned.save_checkpoint(path, {"step": 1})
+        with pytest.raises(RuntimeError, match="refuses to be pickled"):
+            learned.save_checkpoint(path, {"step": 2, "unsaveable": Unsaveable()})
+    finally:
+        os.umask(previous)
+    assert torch.load(path, weights_only=True) == {"step": 1}
+    assert path.stat().st_mode & 0o777 == 0o644
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
 
 
 def test_shipped_weights_are_the_documented_recipe() -> None:
