@@ -34,8 +34,6 @@ _HELP = {
     "(the public code's)",
     "target": "loss on future positions or on per-step displacements",
     "category_weights": "weight each point by metric weight / frequency of its category",
-    "final_step_weight": "loss weight of the last future step over the first's (linear "
-    "between, mean 1)",
     "rotate": "random rotation of every scene",
     "rotation_step": "degrees: rotate by random multiples of it only (90: keep a street grid's "
     "directions); 0: any angle",

@@ -64,9 +64,6 @@ class TrainConfig:
     target: str = "positions"
     """Loss on future "positions" or per-step "displacements"."""
     category_weights: bool = True
-    final_step_weight: float = 1.0
-    """Loss weight of the last future step over the first's, linear in between and scaled to
-    mean 1 (FDE scores the last step alone, ADE all six alike); 1: every step alike."""
     rotate: bool = True
     rotation_step: float = 0.0
     """Degrees; > 0: turn scenes by random multiples of it only (90 keeps a street grid's
@@ -153,11 +150,6 @@ class TrainConfig:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(
                 f"TrainConfig.ema_decay: expected 0 <= decay < 1, got {self.ema_decay}"
-            )
-        if not self.final_step_weight > 0.0:
-            raise ValueError(
-                f"TrainConfig.final_step_weight: expected a weight > 0, got "
-                f"{self.final_step_weight}"
             )
         if not self.weight_decay >= 0.0:
             raise ValueError(
@@ -312,9 +304,6 @@ def trajectory_loss(
     weight = (mask & considered[..., None]).float()  # (B, N, 6)
     if weights is not None:
         weight = weight * weights[batch["future_category"]]
-    if config.final_step_weight != 1.0:
-        steps = torch.linspace(1.0, config.final_step_weight, future.shape[2], device=future.device)
-        weight = weight * (steps / steps.mean())  # (B, N, 6)
     diff = prediction - future  # (B, N, 6, 2)
     if config.target == "displacements":
         last = batch["history"][:, :, -1:, :2]  # (B, N, 1, 2)

@@ -225,22 +225,6 @@ def test_loss_ignores_unscored_points(windows, loss, target):
     assert reference > 0.5
 
 
-def test_final_step_weight_ramps_the_loss_over_the_future(windows):
-    batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
-    scored = (batch["future_mask"] & batch["history_mask"][:, :, -1:]).float()  # (B, N, 6)
-    ramp = TrainConfig(final_step_weight=3.0)
-    for step, step_weight in ((0, 0.5), (5, 1.5)):  # weights 1 and 3 over their mean 2
-        prediction = batch["future"].clone()
-        prediction[:, :, step, 0] += 1.0  # 1 m off at this step only
-        share = float(scored[:, :, step].sum() / scored.sum())
-        flat = trajectory_loss(prediction, batch, TrainConfig(), None)
-        ramped = trajectory_loss(prediction, batch, ramp, None)
-        assert math.isclose(float(flat), share, rel_tol=1e-3)
-        assert math.isclose(float(ramped), step_weight * share, rel_tol=1e-3)
-    with pytest.raises(ValueError, match="final_step_weight"):
-        TrainConfig(final_step_weight=0.0)
-
-
 def _weights_equal(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
