@@ -1,0 +1,167 @@
+"""S2TNet's speed with 1 and with 2 torch threads in one process, interleaved.
+
+Usage: python benchmarks/threads.py [--data-dir DIR] [--files 12] [--blocks 3] [--json OUT]
+
+What a user's single process does with the shipped held-out weights and recipe:
+
+* a training step of the held-out recipe (right-angle turns, agents removed, forward with
+  the detached rollout, the category-weighted loss, backward, clipping, fused Adam) at the
+  recipe's per-process batch and at the batch one process runs to keep its global batch;
+* inference at batch 64 and at batch 1 (the predictive-feature wrapper's case) with the
+  weights' own test-time rotations.
+
+Each measure alternates its thread counts in blocks (1, 2, 2, 1, repeated ``--blocks``
+times), so that the machine's swings hit both alike; the table gives each count's median
+block and the ratio of the medians. Windows: training from the first ``--files`` of the
+recipe's training files, inference from the held-out files (``VALIDATION_FILES``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
+
+from s2t_gym.cli import write_json_atomic  # noqa: E402
+from s2t_gym.data.apolloscape import load_windows, select_files  # noqa: E402
+from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
+from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
+from s2t_gym.training import (  # noqa: E402
+    Recipe,
+    WindowSet,
+    augment,
+    category_weights,
+    drop_agents,
+    trajectory_loss,
+)
+
+DEFAULT_JSON = Path(__file__).parent / "results" / "threads.json"
+THREADS = (1, 2)
+
+
+def training_steps(
+    recipe: Recipe, windows: WindowSet, batch_size: int, steps: int
+) -> Callable[[], float]:
+    """A block of ``steps`` recipe steps on a fresh model; returns seconds per step."""
+    config = recipe.train_config
+    weights = category_weights(windows.windows)
+    generator = torch.Generator().manual_seed(0)
+    order = windows.batches(batch_size, generator)
+
+    def block() -> float:
+        torch.manual_seed(0)
+        model = S2TNetPredictor.model_class(recipe.model_config)
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
+        model.train()
+        start = time.perf_counter()
+        for index in order[:steps]:
+            batch = augment(windows.batch(index), generator, config.rotation_step)
+            batch = drop_agents(batch, generator, config.agent_dropout)
+            prediction = model(batch["history"], batch["history_mask"], batch["category"])
+            loss = trajectory_loss(prediction, batch, config, weights)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+        return (time.perf_counter() - start) / steps
+
+    return block
+
+
+def inference(
+    predictor: S2TNetPredictor, windows: WindowSet, batch_size: int, count: int
+) -> Callable[[], float]:
+    """A block predicting ``count`` batches of ``batch_size``; returns ms per window."""
+    picks = np.linspace(0, windows.size - batch_size, count).astype(int)
+    data = [windows.batch(np.arange(i, i + batch_size)) for i in picks]
+
+    def block() -> float:
+        start = time.perf_counter()
+        with torch.inference_mode():
+            for b in data:
+                predictor.predict_tensors(b["history"], b["history_mask"], b["category"])
+        return 1e3 * (time.perf_counter() - start) / (count * batch_size)
+
+    return block
+
+
+def interleave(block: Callable[[], float], blocks: int) -> dict[int, list[float]]:
+    """Run ``block`` under each thread count in the order 1, 2, 2, 1, ... after a warm-up."""
+    times: dict[int, list[float]] = {n: [] for n in THREADS}
+    for n in THREADS:
+        torch.set_num_threads(n)
+        block()
+    for _ in range(blocks):
+        for n in THREADS + THREADS[::-1]:
+            torch.set_num_threads(n)
+            times[n].append(block())
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
+    parser.add_argument("--files", type=int, default=12, help="training files to draw from")
+    parser.add_argument("--blocks", type=int, default=3, help="rounds of 1, 2, 2, 1 blocks")
+    parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    args = parser.parse_args()
+
+    recipe = Recipe.of("s2tnet", "heldout")
+    predictor = S2TNetPredictor.load("heldout")
+    train_windows = WindowSet(
+        load_windows(select_files(args.data_dir, recipe.train_files[: args.files]))
+    )
+    held_out = WindowSet(load_windows(select_files(args.data_dir, VALIDATION_FILES)))
+    per_process = recipe.train_config.batch_size
+    measures = {
+        f"training step, batch {per_process} (s)": training_steps(
+            recipe, train_windows, per_process, 30
+        ),
+        f"training step, batch {per_process * recipe.processes} (s)": training_steps(
+            recipe, train_windows, per_process * recipe.processes, 15
+        ),
+        f"inference, batch 64, {predictor.test_rotations} rotations (ms per window)": inference(
+            predictor, held_out, 64, 6
+        ),
+        f"inference, batch 1, {predictor.test_rotations} rotations (ms per window)": inference(
+            predictor, held_out, 1, 100
+        ),
+    }
+    results: dict[str, object] = {
+        "machine": machine(),
+        "date": datetime.date.today().isoformat(),
+        "torch": torch.__version__,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "load_average_start": os.getloadavg()[0],
+        "blocks": args.blocks,
+        "measures": {},
+    }
+    print("| measure | 1 thread (median) | 2 threads (median) | 2 / 1 |")
+    print("| --- | --- | --- | --- |")
+    for name, block in measures.items():
+        times = interleave(block, args.blocks)
+        medians = {n: statistics.median(t) for n, t in times.items()}
+        results["measures"][name] = {"blocks": times, "medians": medians}
+        print(
+            f"| {name} | {medians[1]:.4g} | {medians[2]:.4g} | {medians[2] / medians[1]:.2f} |",
+            flush=True,
+        )
+    results["load_average_end"] = os.getloadavg()[0]
+    write_json_atomic(args.json, results)
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
