@@ -1,16 +1,19 @@
 """Cost of PredictiveFeatureWrapper over the bare highway-env step, per predictor.
 
     python benchmarks/wrapper_speed.py [--predictors cv s2tnet] [--episodes 6] [--untrained]
-                                       [--json OUT]
+                                       [--compile] [--json OUT]
 
 The wrapped env's own highway-env step is timed inside each wrapped step (a timing layer
 between the two), so the overhead (wrapped step / bare step - 1, on total time) compares
 the very same simulated traffic, and the machine's load hits both sides alike. A second
 bare env stepping in lockstep gives the same ratio from medians as a cross-check. The env
 runs at the 2 Hz frames the wrapper needs (simulation_frequency 10); the ego drives with
-the "headway" policy. Goal for ``cv``: <= 10 %. A learned predictor needs its weights;
-with ``--untrained`` one without shipped weights is timed with freshly initialised ones
-(the same computation, meaningless forecasts), labelled so.
+the "headway" policy. Goal for ``cv``: <= 10 %. A learned predictor loads the weights the
+wrapper loads for its name (those trained on highway-env traffic, where shipped); with
+``--untrained`` one without shipped weights is timed with freshly initialised ones (the
+same computation, meaningless forecasts), labelled so. With ``--compile`` the learned
+predictors run through ``predictor.compile()``, timed after one untimed warm-up episode
+(compiling included), whose wall time is printed.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from machine import machine
 from s2t_gym.cli import write_json_atomic
 from s2t_gym.data.highway import ego_action, make_highway_env
 from s2t_gym.predictors import Predictor, make_predictor, predictor_class
+from s2t_gym.predictors.learned import LearnedPredictor
 from s2t_gym.wrappers import PredictiveFeatureWrapper
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "wrapper_speed.json"
@@ -86,6 +90,7 @@ def main() -> None:
     parser.add_argument("--scenario", default="highway-fast-v0")
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--untrained", action="store_true", help="time missing weights fresh")
+    parser.add_argument("--compile", action="store_true", help="learned predictors compiled")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
 
@@ -95,7 +100,7 @@ def main() -> None:
     for name in args.predictors:
         label = name
         try:
-            predictor = make_predictor(name)
+            predictor = make_predictor(name, traffic="highway")
         except FileNotFoundError as error:
             if not args.untrained:
                 print(f"{name}: skipped ({str(error).splitlines()[0]})")
@@ -104,6 +109,12 @@ def main() -> None:
         except ValueError as error:
             print(f"{name}: skipped ({str(error).splitlines()[0]})")
             continue
+        if args.compile and isinstance(predictor, LearnedPredictor):
+            predictor.compile()
+            start = time.perf_counter()
+            lockstep(predictor, args.scenario, 1)
+            print(f"{name}: compiled, warm-up episode {time.perf_counter() - start:.0f} s")
+            label += " (compiled)"
         rows[label] = lockstep(predictor, args.scenario, args.episodes)
     print(f"{args.scenario}, {args.episodes} episodes in lockstep, medians; {machine()}")
     print(
