@@ -4,8 +4,8 @@ Usage: python benchmarks/threads.py [--data-dir DIR] [--files 12] [--blocks 3] [
 
 What a user's single process does with the shipped held-out weights and recipe:
 
-* a training step of the held-out recipe (right-angle turns, agents removed, forward with
-  the detached rollout, the category-weighted loss, backward, clipping, fused Adam) at the
+* a training step of the held-out recipe (its turns and removed agents, forward with the
+  detached rollout, the category-weighted loss, backward, clipping, fused Adam) at the
   recipe's per-process batch and at the batch one process runs to keep its global batch;
 * inference at batch 64 and at batch 1 (the predictive-feature wrapper's case) with the
   weights' own test-time rotations.
@@ -34,7 +34,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
-from s2t_gym.cli import write_json_atomic  # noqa: E402
+from s2t_gym.cli import positive_int, write_json_atomic  # noqa: E402
 from s2t_gym.data.apolloscape import load_windows, select_files  # noqa: E402
 from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
 from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
@@ -67,8 +67,11 @@ def training_steps(
         model.train()
         start = time.perf_counter()
         for index in order[:steps]:
-            batch = augment(windows.batch(index), generator, config.rotation_step)
-            batch = drop_agents(batch, generator, config.agent_dropout)
+            batch = windows.batch(index)
+            if config.rotate:
+                batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
+            if config.agent_dropout:
+                batch = drop_agents(batch, generator, config.agent_dropout)
             prediction = model(batch["history"], batch["history_mask"], batch["category"])
             loss = trajectory_loss(prediction, batch, config, weights)
             optimizer.zero_grad(set_to_none=True)
@@ -113,8 +116,8 @@ def interleave(block: Callable[[], float], blocks: int) -> dict[int, list[float]
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
-    parser.add_argument("--files", type=int, default=12, help="training files to draw from")
-    parser.add_argument("--blocks", type=int, default=3, help="rounds of 1, 2, 2, 1 blocks")
+    parser.add_argument("--files", type=positive_int, default=12, help="training files used")
+    parser.add_argument("--blocks", type=positive_int, default=3, help="rounds of 1, 2, 2, 1")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
 
