@@ -1,6 +1,7 @@
 """S2TNet's speed with 1 and with 2 torch threads in one process, interleaved.
 
-Usage: python benchmarks/threads.py [--data-dir DIR] [--files 12] [--blocks 3] [--json OUT]
+Usage: python benchmarks/threads.py [--data-dir DIR] [--files 12] [--blocks 3] [--compile]
+                                   [--json OUT]
 
 What a user's single process does with the shipped held-out weights and recipe:
 
@@ -8,7 +9,10 @@ What a user's single process does with the shipped held-out weights and recipe:
   detached rollout, the category-weighted loss, backward, clipping, fused Adam) at the
   recipe's per-process batch and at the batch one process runs to keep its global batch;
 * inference at batch 64 and at batch 1 (the predictive-feature wrapper's case) with the
-  weights' own test-time rotations.
+  weights' own test-time rotations;
+* with ``--compile``, the same inference through ``S2TNetPredictor.compile()``: one compiled
+  copy per thread count, each compiled under its own count (inductor builds its kernels for
+  the threads in force), after an untimed warm-up that includes the compiling.
 
 Each measure alternates its thread counts in blocks (1, 2, 2, 1, repeated ``--blocks``
 times), so that the machine's swings hit both alike; the table gives each count's median
@@ -19,6 +23,7 @@ recipe's training files, inference from the held-out files (``VALIDATION_FILES``
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime
 import os
 import statistics
@@ -100,16 +105,16 @@ def inference(
     return block
 
 
-def interleave(block: Callable[[], float], blocks: int) -> dict[int, list[float]]:
-    """Run ``block`` under each thread count in the order 1, 2, 2, 1, ... after a warm-up."""
+def interleave(blocks: dict[int, Callable[[], float]], rounds: int) -> dict[int, list[float]]:
+    """Run each thread count's block under it in the order 1, 2, 2, 1, ... after a warm-up."""
     times: dict[int, list[float]] = {n: [] for n in THREADS}
     for n in THREADS:
         torch.set_num_threads(n)
-        block()
-    for _ in range(blocks):
+        blocks[n]()
+    for _ in range(rounds):
         for n in THREADS + THREADS[::-1]:
             torch.set_num_threads(n)
-            times[n].append(block())
+            times[n].append(blocks[n]())
     return times
 
 
@@ -118,6 +123,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
     parser.add_argument("--files", type=positive_int, default=12, help="training files used")
     parser.add_argument("--blocks", type=positive_int, default=3, help="rounds of 1, 2, 2, 1")
+    parser.add_argument("--compile", action="store_true", help="also time compiled inference")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
 
@@ -128,6 +134,7 @@ def main() -> None:
     )
     held_out = WindowSet(load_windows(select_files(args.data_dir, VALIDATION_FILES)))
     per_process = recipe.train_config.batch_size
+    rotations = predictor.test_rotations
     measures = {
         f"training step, batch {per_process} (s)": training_steps(
             recipe, train_windows, per_process, 30
@@ -135,13 +142,24 @@ def main() -> None:
         f"training step, batch {per_process * recipe.processes} (s)": training_steps(
             recipe, train_windows, per_process * recipe.processes, 15
         ),
-        f"inference, batch 64, {predictor.test_rotations} rotations (ms per window)": inference(
+        f"inference, batch 64, {rotations} rotations (ms per window)": inference(
             predictor, held_out, 64, 6
         ),
-        f"inference, batch 1, {predictor.test_rotations} rotations (ms per window)": inference(
+        f"inference, batch 1, {rotations} rotations (ms per window)": inference(
             predictor, held_out, 1, 100
         ),
     }
+    blocks = {name: dict.fromkeys(THREADS, block) for name, block in measures.items()}
+    if args.compile:
+        compiled = {
+            n: S2TNetPredictor(
+                predictor.config, copy.deepcopy(predictor.model), test_rotations=rotations
+            ).compile()
+            for n in THREADS
+        }
+        for batch_size, count in ((64, 6), (1, 100)):
+            name = f"inference, batch {batch_size}, {rotations} rotations, compiled (ms per window)"
+            blocks[name] = {n: inference(compiled[n], held_out, batch_size, count) for n in THREADS}
     results: dict[str, object] = {
         "machine": machine(),
         "date": datetime.date.today().isoformat(),
@@ -153,8 +171,8 @@ def main() -> None:
     }
     print("| measure | 1 thread (median) | 2 threads (median) | 2 / 1 |")
     print("| --- | --- | --- | --- |")
-    for name, block in measures.items():
-        times = interleave(block, args.blocks)
+    for name, by_threads in blocks.items():
+        times = interleave(by_threads, args.blocks)
         medians = {n: statistics.median(t) for n, t in times.items()}
         results["measures"][name] = {"blocks": times, "medians": medians}
         print(
