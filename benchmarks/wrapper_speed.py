@@ -1,7 +1,7 @@
 """Cost of PredictiveFeatureWrapper over the bare highway-env step, per predictor.
 
     python benchmarks/wrapper_speed.py [--predictors cv s2tnet] [--episodes 6] [--untrained]
-                                       [--compile] [--json OUT]
+                                       [--compile] [--threads 1] [--json OUT]
 
 The wrapped env's own highway-env step is timed inside each wrapped step (a timing layer
 between the two), so the overhead (wrapped step / bare step - 1, on total time) compares
@@ -13,7 +13,8 @@ wrapper loads for its name (those trained on highway-env traffic, where shipped)
 ``--untrained`` one without shipped weights is timed with freshly initialised ones (the
 same computation, meaningless forecasts), labelled so. With ``--compile`` the learned
 predictors run through ``predictor.compile()``, timed after one untimed warm-up episode
-(compiling included), whose wall time is printed.
+(compiling included), whose wall time is printed. Torch runs ``--threads`` threads
+(default 1: one scene at a time gains nothing measurable from a second).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 import gymnasium as gym
 from machine import machine
 
-from s2t_gym.cli import write_json_atomic
+from s2t_gym.cli import positive_int, write_json_atomic
 from s2t_gym.data.highway import ego_action, make_highway_env
 from s2t_gym.predictors import Predictor, make_predictor, predictor_class
 from s2t_gym.predictors.learned import LearnedPredictor
@@ -49,11 +50,11 @@ class StepTimer(gym.Wrapper):
         return result
 
 
-def lockstep(predictor: Predictor, scenario: str, episodes: int) -> dict[str, float]:
+def lockstep(predictor: Predictor, scenario: str, episodes: int, threads: int) -> dict[str, float]:
     """Step times of the wrapped env, of its own inner env, and of a bare twin."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     twin = make_highway_env(scenario)
     inner = StepTimer(make_highway_env(scenario))
     wrapped = PredictiveFeatureWrapper(inner, predictor)
@@ -91,6 +92,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--untrained", action="store_true", help="time missing weights fresh")
     parser.add_argument("--compile", action="store_true", help="learned predictors compiled")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
 
@@ -112,10 +114,10 @@ def main() -> None:
         if args.compile and isinstance(predictor, LearnedPredictor):
             predictor.compile()
             start = time.perf_counter()
-            lockstep(predictor, args.scenario, 1)
+            lockstep(predictor, args.scenario, 1, args.threads)
             print(f"{name}: compiled, warm-up episode {time.perf_counter() - start:.0f} s")
             label += " (compiled)"
-        rows[label] = lockstep(predictor, args.scenario, args.episodes)
+        rows[label] = lockstep(predictor, args.scenario, args.episodes, args.threads)
     print(f"{args.scenario}, {args.episodes} episodes in lockstep, medians; {machine()}")
     print(
         f"{'predictor':<20} {'steps':>6} {'bare ms':>8} {'wrapped ms':>11} {'wrapper ms':>11} "
@@ -130,7 +132,13 @@ def main() -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         args.json,
-        {"machine": machine(), "scenario": args.scenario, "episodes": args.episodes, **rows},
+        {
+            "machine": machine(),
+            "scenario": args.scenario,
+            "episodes": args.episodes,
+            "threads": args.threads,
+            **rows,
+        },
     )
 
 
