@@ -89,7 +89,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--predictors", nargs="+", default=["cv", "s2tnet"])
     parser.add_argument("--scenario", default="highway-fast-v0")
-    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--episodes", type=positive_int, default=6)
     parser.add_argument("--untrained", action="store_true", help="time missing weights fresh")
     parser.add_argument("--compile", action="store_true", help="learned predictors compiled")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
