@@ -132,7 +132,10 @@ class LearnedPredictor(Predictor):
         at batch 1: two to three times as fast, see ``benchmarks/RESULTS.md``). The price is
         paid at the first predictions: compiling takes minutes on a 2-core CPU, and once
         more for the first batch of another shape class; torch caches the kernels on disk,
-        so later processes start faster. Checkpoints and training are unaffected.
+        so later processes start faster. The kernels are built for the torch thread count in
+        force when they compile and kept if it changes later, and the disk cache serves only
+        that count: set it first (a second thread speeds large batches up; one window at a
+        time gains nothing from it). Checkpoints and training are unaffected.
         ``options`` go to ``torch.compile`` (default: inductor, ``dynamic=True``, as the
         number of agents changes from scene to scene).
         """
