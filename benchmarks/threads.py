@@ -34,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
@@ -46,10 +45,11 @@ from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
 from s2t_gym.training import (  # noqa: E402
     Recipe,
     WindowSet,
-    augment,
+    augmented,
     category_weights,
-    drop_agents,
-    trajectory_loss,
+    make_optimizer,
+    noam_rate,
+    optimizer_step,
 )
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "threads.json"
@@ -64,25 +64,22 @@ def training_steps(
     weights = category_weights(windows.windows)
     generator = torch.Generator().manual_seed(0)
     order = windows.batches(batch_size, generator)
+    if len(order) < steps:
+        raise SystemExit(
+            f"threads.py: the --files chosen give {windows.size} training windows, "
+            f"{len(order)} batches of {batch_size}, and a block takes {steps}: use more files"
+        )
+    d_model = recipe.model_config.d_model
 
     def block() -> float:
         torch.manual_seed(0)
         model = S2TNetPredictor.model_class(recipe.model_config)
-        optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
-        model.train()
+        optimizer = make_optimizer(model, config)
         start = time.perf_counter()
-        for index in order[:steps]:
-            batch = windows.batch(index)
-            if config.rotate:
-                batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
-            if config.agent_dropout:
-                batch = drop_agents(batch, generator, config.agent_dropout)
-            prediction = model(batch["history"], batch["history_mask"], batch["category"])
-            loss = trajectory_loss(prediction, batch, config, weights)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
+        for step, index in enumerate(order[:steps]):
+            batch = augmented(windows.batch(index), generator, config)
+            rate = noam_rate(step, config, d_model)
+            optimizer_step(model, optimizer, batch, config, weights, rate)
         return (time.perf_counter() - start) / steps
 
     return block
@@ -135,31 +132,30 @@ def main() -> None:
     held_out = WindowSet(load_windows(select_files(args.data_dir, VALIDATION_FILES)))
     per_process = recipe.train_config.batch_size
     rotations = predictor.test_rotations
-    measures = {
+    training = {
         f"training step, batch {per_process} (s)": training_steps(
             recipe, train_windows, per_process, 30
         ),
         f"training step, batch {per_process * recipe.processes} (s)": training_steps(
             recipe, train_windows, per_process * recipe.processes, 15
         ),
-        f"inference, batch 64, {rotations} rotations (ms per window)": inference(
-            predictor, held_out, 64, 6
-        ),
-        f"inference, batch 1, {rotations} rotations (ms per window)": inference(
-            predictor, held_out, 1, 100
-        ),
     }
-    blocks = {name: dict.fromkeys(THREADS, block) for name, block in measures.items()}
+    blocks = {name: dict.fromkeys(THREADS, block) for name, block in training.items()}
+    # Compiled kernels are built for the thread count in force: one compiled copy per count.
+    predictors = {"": dict.fromkeys(THREADS, predictor)}
     if args.compile:
-        compiled = {
+        predictors[", compiled"] = {
             n: S2TNetPredictor(
                 predictor.config, copy.deepcopy(predictor.model), test_rotations=rotations
             ).compile()
             for n in THREADS
         }
+    for label, by_threads in predictors.items():
         for batch_size, count in ((64, 6), (1, 100)):
-            name = f"inference, batch {batch_size}, {rotations} rotations, compiled (ms per window)"
-            blocks[name] = {n: inference(compiled[n], held_out, batch_size, count) for n in THREADS}
+            name = f"inference, batch {batch_size}, {rotations} rotations{label} (ms per window)"
+            blocks[name] = {
+                n: inference(by_threads[n], held_out, batch_size, count) for n in THREADS
+            }
     results: dict[str, object] = {
         "machine": machine(),
         "date": datetime.date.today().isoformat(),

@@ -362,6 +362,55 @@ def drop_agents(
     return out
 
 
+def augmented(
+    batch: dict[str, torch.Tensor], generator: torch.Generator, config: TrainConfig
+) -> dict[str, torch.Tensor]:
+    """The recipe's augmentations of a training batch: its turns, then its removed agents."""
+    if config.rotate:
+        batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
+    if config.agent_dropout:
+        batch = drop_agents(batch, generator, config.agent_dropout)
+    return batch
+
+
+def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
+    """The recipe's Adam (AdamW with weight decay); its rate is set at every step."""
+    adam = torch.optim.AdamW if config.weight_decay else torch.optim.Adam
+    # The fused step updates all of the model's small tensors in one kernel: on CPU about 7 x
+    # faster than the default multi-tensor step (benchmarks/RESULTS.md).
+    return adam(
+        model.parameters(),
+        lr=0.0,
+        betas=(0.9, 0.98),
+        eps=1e-9,
+        weight_decay=config.weight_decay,
+        fused=True,
+    )
+
+
+def optimizer_step(
+    trained: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: dict[str, torch.Tensor],
+    config: TrainConfig,
+    weights: torch.Tensor,
+    rate: float,
+) -> torch.Tensor:
+    """One step at learning rate ``rate``: forward in training mode, the loss, backward,
+    clipping, the update; returns the loss. ``trained``: the model or its DDP wrapper."""
+    for group in optimizer.param_groups:
+        group["lr"] = rate
+    trained.train()
+    prediction = trained(batch["history"], batch["history_mask"], batch["category"])
+    loss = trajectory_loss(prediction, batch, config, weights)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if config.grad_clip:
+        nn.utils.clip_grad_norm_(trained.parameters(), config.grad_clip)
+    optimizer.step()
+    return loss
+
+
 SELECTION_KEY = "weighted_ADE"
 """Validation key that picks the best checkpoint: WSADE renormalised over present categories."""
 
@@ -439,17 +488,7 @@ def train(
     torch.manual_seed(config.seed)
     model = cls.model_class(model_config).to(device)
     ema = copy.deepcopy(model) if config.ema_decay else None
-    adam = torch.optim.AdamW if config.weight_decay else torch.optim.Adam
-    # The fused step updates all of the model's small tensors in one kernel: on CPU about 7 x
-    # faster than the default multi-tensor step (benchmarks/RESULTS.md).
-    optimizer = adam(
-        model.parameters(),
-        lr=0.0,
-        betas=(0.9, 0.98),
-        eps=1e-9,
-        weight_decay=config.weight_decay,
-        fused=True,
-    )
+    optimizer = make_optimizer(model, config)
     summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
     step = 0
     d_model = int(getattr(model_config, "d_model", 32))
@@ -552,22 +591,10 @@ def train(
         index = epoch_cache[1][position * world + rank]
         generator = _generator(config.seed, step, rank + 1)
         torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
-        batch = data.batch(index)
-        if config.rotate:
-            batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
-        if config.agent_dropout:
-            batch = drop_agents(batch, generator, config.agent_dropout)
+        batch = augmented(data.batch(index), generator, config)
         batch = {k: v.to(device) for k, v in batch.items()}
-        for group in optimizer.param_groups:
-            group["lr"] = noam_rate(step, config, d_model)
-        model.train()
-        prediction = trained(batch["history"], batch["history_mask"], batch["category"])
-        loss = trajectory_loss(prediction, batch, config, weights)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if config.grad_clip:
-            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-        optimizer.step()
+        rate = noam_rate(step, config, d_model)
+        loss = optimizer_step(trained, optimizer, batch, config, weights, rate)
         if ema is not None:
             update_average(ema, model, step, config)
         step += 1

@@ -18,7 +18,7 @@ from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors import make_predictor
-from s2t_gym.predictors.s2tnet import S2TNetConfig
+from s2t_gym.predictors.s2tnet import S2TNet, S2TNetConfig
 from s2t_gym.train_command import train_config
 from s2t_gym.training import (
     SELECTION_KEY,
@@ -26,9 +26,12 @@ from s2t_gym.training import (
     TrainConfig,
     WindowSet,
     augment,
+    augmented,
     category_weights,
     drop_agents,
+    make_optimizer,
     noam_rate,
+    optimizer_step,
     train,
     trajectory_loss,
     update_average,
@@ -223,6 +226,32 @@ def test_loss_ignores_unscored_points(windows, loss, target):
     assert torch.equal(trajectory_loss(moved, batch, config, None), reference)
     assert trajectory_loss(batch["future"], batch, config, None) < 1e-3
     assert reference > 0.5
+
+
+def test_training_batch_is_augmented_only_as_the_recipe_says(windows):
+    batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
+    plain = augmented(batch, torch.Generator(), TrainConfig(rotate=False))
+    assert all(torch.equal(plain[k], batch[k]) for k in batch)
+    config = TrainConfig(rotation_step=90, rotation_jitter=10, agent_dropout=0.5)
+    both = augmented(batch, torch.Generator().manual_seed(0), config)
+    generator = torch.Generator().manual_seed(0)
+    expected = drop_agents(augment(batch, generator, 90, 10), generator, 0.5)
+    assert all(torch.equal(both[k], expected[k]) for k in batch)
+    assert not torch.equal(both["history_mask"], batch["history_mask"])
+
+
+@pytest.mark.parametrize("grad_clip", [0.0, 1e-3])
+def test_optimizer_step_clips_gradients_only_when_asked(windows, grad_clip):
+    batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
+    config = TrainConfig(grad_clip=grad_clip)
+    torch.manual_seed(0)
+    model = S2TNet(SMALL)
+    before = [p.detach().clone() for p in model.parameters()]
+    loss = optimizer_step(model, make_optimizer(model, config), batch, config, None, 1e-3)
+    norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in model.parameters()]))
+    assert loss > 0
+    assert (norm <= 1e-3 * 1.0001) == (grad_clip > 0)
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
 
 
 def _weights_equal(a: dict, b: dict) -> bool:
