@@ -11,7 +11,9 @@ checkpoint's own, the shipped default):
 * latency at batch 1 (median milliseconds per window over 100 windows);
 * FLOPs per window (``torch.utils.flop_counter``) and the achieved fraction of the rate of a
   1024 x 1024 float32 matmul measured in the same run;
-* one training step at batch 64 (forward with the detached rollout, backward, Adam).
+* one training step at batch 64 of the checkpoint's recipe (its turns and removed agents,
+  forward with the detached rollout, the category-weighted loss, backward, clipping, fused
+  Adam; ``TrainConfig``'s defaults where the checkpoint records no recipe).
 
 ``--compile`` adds the same throughput and latency through ``S2TNetPredictor.compile()``
 (``torch.compile``), after a warm-up pass whose wall time (compiling included) is reported,
@@ -21,6 +23,7 @@ and the largest difference between compiled and eager predictions over every win
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime
 import math
 import os
@@ -36,11 +39,19 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
-from s2t_gym.cli import write_json_atomic  # noqa: E402
+from s2t_gym.cli import positive_int, write_json_atomic  # noqa: E402
 from s2t_gym.data.apolloscape import load_windows, select_files  # noqa: E402
 from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
 from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
-from s2t_gym.training import TrainConfig, WindowSet, trajectory_loss  # noqa: E402
+from s2t_gym.training import (  # noqa: E402
+    Recipe,
+    TrainConfig,
+    WindowSet,
+    augmented,
+    category_weights,
+    make_optimizer,
+    optimizer_step,
+)
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "s2tnet_speed.json"
 PUBLIC = {"windows_per_s_b64": 5.0, "ms_per_window_b1": 321.0, "train_step_s_b64": 9.5}
@@ -92,31 +103,40 @@ def flops_per_window(predictor: S2TNetPredictor, data: list[dict[str, torch.Tens
     return counter.get_total_flops() / count
 
 
-def train_step(predictor: S2TNetPredictor, data: list[dict[str, torch.Tensor]]) -> float:
-    model = predictor.model
-    config = TrainConfig()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+def train_step(
+    predictor: S2TNetPredictor,
+    windows: WindowSet,
+    data: list[dict[str, torch.Tensor]],
+    config: TrainConfig,
+) -> float:
+    """Mean seconds of a recipe step on a copy of the model, over batches 3 to 12."""
+    model = copy.deepcopy(predictor.model)
+    optimizer = make_optimizer(model, config)
+    weights = category_weights(windows.windows)
+    generator = torch.Generator().manual_seed(0)
     times = []
     for i, b in enumerate(data[:12]):
         start = time.perf_counter()
-        model.train()
-        prediction = model(b["history"], b["history_mask"], b["category"])
-        loss = trajectory_loss(prediction, b, config, None)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+        optimizer_step(model, optimizer, augmented(b, generator, config), config, weights, 1e-4)
         if i >= 2:
             times.append(time.perf_counter() - start)
-    model.eval()
     return statistics.mean(times)
+
+
+def recipe_config(checkpoint: str | None) -> TrainConfig:
+    """The training settings ``checkpoint`` records; the defaults where it records none."""
+    try:
+        return Recipe.of("s2tnet", checkpoint).train_config
+    except (FileNotFoundError, ValueError):
+        return TrainConfig()
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
     parser.add_argument("--checkpoint", default=None, help="weights (default: shipped/untrained)")
-    parser.add_argument("--threads", type=int, default=os.cpu_count())
-    parser.add_argument("--max-windows", type=int, default=None, help="a quick check only")
+    parser.add_argument("--threads", type=positive_int, default=os.cpu_count())
+    parser.add_argument("--max-windows", type=positive_int, default=None, help="a quick check")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     parser.add_argument(
@@ -184,7 +204,7 @@ def main() -> None:
                     "flops_per_window": flops,
                     "fraction_of_matmul_rate_b64": speed * flops / (rate * 1e9),
                 }
-    results["train_step_s_b64"] = train_step(base, data64)
+    results["train_step_s_b64"] = train_step(base, windows, data64, recipe_config(args.checkpoint))
     rows = [
         ("parameters", f"{results['parameters']:,}", "222,210 trained"),
         ("1024^2 matmul GFLOP/s", f"{rate:.1f}", ""),

@@ -19,6 +19,7 @@ import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from s2t_gym.atomic import write_text_atomic
@@ -106,8 +107,9 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint",
         default=None,
-        help="checkpoint file, or shipped weights: apolloscape, highway (default: those "
-        "trained on --source's traffic)",
+        help="checkpoint file, or the name of shipped weights: apolloscape (trained on all "
+        "53 sequences), heldout (on the 45 outside --split validation), highway, highway-mix "
+        "(S2TNet's) (default: apolloscape; evaluate --source highway: highway)",
     )
     parser.add_argument(
         "--compile",
@@ -142,6 +144,14 @@ def build_predictor(args: argparse.Namespace, traffic: str = "apolloscape") -> P
             raise ValueError(f"--compile: predictor {args.predictor!r} has no torch model")
         predictor.compile()
     return predictor
+
+
+def output_file(text: str) -> str:
+    """argparse type of a file to write: its folder must exist, checked before any work."""
+    folder = Path(text).parent
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"the folder {folder} of {text} does not exist")
+    return text
 
 
 def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
@@ -257,6 +267,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--json",
+        type=output_file,
         default=None,
         metavar="OUT",
         help="write the Table 1 columns and the counts to this JSON file",
@@ -334,7 +345,7 @@ def add_export_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data-dir", default=None, help="ApolloScape folder (default: $S2T_APOLLOSCAPE_DIR)"
     )
-    parser.add_argument("--out", required=True, help="submission file to write")
+    parser.add_argument("--out", type=output_file, required=True, help="submission file to write")
 
 
 def run_export(args: argparse.Namespace) -> int:

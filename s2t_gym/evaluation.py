@@ -48,7 +48,7 @@ def evaluate(
 
     Args:
         predictor: a ``Predictor``, or a registered name (``"cv"``) built with its defaults
-            (a learned one with its shipped weights for ``source``'s traffic).
+            (a learned one with its shipped weights for the env's traffic).
         env_or_config: a prediction env (``gymnasium.make(...)`` or ``PredictionEnv``), or a
             config / dict of options for ``PredictionEnv(source, config)``; None: defaults.
         source: the source to build the env from when no env is given.
@@ -61,8 +61,9 @@ def evaluate(
             the other windows of its batch. It reads the episode from the env after
             ``reset``, so wrappers' ``step`` (e.g. a ``TimeLimit``) do not apply.
         batch_size: windows per ``predict`` call when ``batched``.
-        episodes: names of the source's episodes to play (default: all ``episodes()``, in
-            order); for a simulator, the number of episodes, seeded ``seed``, ``seed + 1``...
+        episodes: names of the source's episodes to play, each once (default: all
+            ``episodes()``, in order); or a number of episodes, each ``reset`` with the
+            seeds ``seed``, ``seed + 1``... (a simulator's traffic, or files drawn at random).
         seed: first reset seed of a simulator's episodes.
         metrics: the accumulator that scores the run (each window through its
             ``update_scenes``), e.g. a subclass that also keeps scores per group of agents;
@@ -73,8 +74,6 @@ def evaluate(
     Returns:
         The run's accumulator: ``.result()`` gives WSADE, ADEv, ... and counts.
     """
-    if isinstance(predictor, str):
-        predictor = make_predictor(predictor, traffic=source)
     if max_windows is not None:
         check_int("evaluate", "max_windows", max_windows, 1)
     check_int("evaluate", "batch_size", batch_size, 1)
@@ -95,9 +94,11 @@ def evaluate(
     base = env.unwrapped
     if not isinstance(base, PredictionEnv):
         raise TypeError(f"evaluate: expected a PredictionEnv, got {type(base).__name__}")
-    if isinstance(base.source, HighwaySource):
-        warn_if_not_trained_on(predictor, base.source.config.scenario)
     try:
+        if isinstance(predictor, str):
+            predictor = make_predictor(predictor, traffic=base.source.name)
+        if isinstance(base.source, HighwaySource):
+            warn_if_not_trained_on(predictor, base.source.config.scenario)
         plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)
         metrics = DisplacementMetrics() if metrics is None else metrics
         bar = tqdm(
@@ -157,11 +158,17 @@ def _episode_plan(
         if not named:
             raise ValueError(
                 f"evaluate: source {base.source.name!r} has no named episodes; "
-                "pass episodes=<number of episodes to generate>"
+                "pass episodes=<number of episodes to generate> (`--episodes N`)"
             )
         episodes = named
     if isinstance(episodes, str):
         raise TypeError(f"evaluate: episodes must be a list of names, got {episodes!r}")
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("evaluate: episodes is empty; pass None to play every episode")
+    repeated = sorted({name for name in episodes if episodes.count(name) > 1})
+    if repeated:
+        raise ValueError(f"evaluate: episodes {repeated} are named more than once")
     return [{"options": {"episode": name}} for name in episodes]
 
 

@@ -63,7 +63,9 @@ _HELP = {
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``s2t-gym train`` (one per ``TrainConfig`` field, plus data and output)."""
-    parser.add_argument("--predictor", required=True, help="learned predictor to train (s2tnet)")
+    parser.add_argument(
+        "--predictor", required=True, help="learned predictor to train (s2tnet or grip)"
+    )
     parser.add_argument(
         "--data-dir", default=None, help="ApolloScape folder ($S2T_APOLLOSCAPE_DIR)"
     )

@@ -15,7 +15,7 @@ import pytest
 from s2t_gym.cli import COMMANDS, Command, main, write_json_atomic
 from s2t_gym.data import load_windows, select_files
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
-from s2t_gym.predictors import ConstantVelocity
+from s2t_gym.predictors import ConstantVelocity, Predictor
 
 SLICE = "result_9048_1_frame.txt"
 
@@ -25,6 +25,23 @@ def evaluate_args(data_dir: Path, *extra: str) -> list[str]:
         "evaluate", "--predictor", "cv", "--data-dir", str(data_dir), "--files", SLICE,
         "--max-windows", "25", "--quiet", *extra,
     ]  # fmt: skip
+
+
+def direct_result(
+    data_dir: Path, predictor: Predictor, files: list[str], stride: int = 1, limit: int = 0
+) -> dict[str, float]:
+    """The metric over the first ``limit`` windows (0: all) of ``files``, scored directly."""
+    scenes = load_windows(select_files(data_dir, files), stride)
+    if limit:
+        scenes = scenes[np.arange(limit)]
+    metrics = DisplacementMetrics()
+    metrics.update_scenes(predictor.predict(scenes.observation()), scenes)
+    return metrics.result()
+
+
+def assert_same_scores(cli: dict[str, float], direct: dict[str, float]) -> None:
+    for key, value in direct.items():
+        assert cli[key] == pytest.approx(value, rel=1e-9), key
 
 
 def test_evaluate_prints_table_1_and_writes_json(
@@ -40,14 +57,7 @@ def test_evaluate_prints_table_1_and_writes_json(
     assert set(result) == {"predictor", "windows", *TABLE_COLUMNS, *counts}
     assert result["windows"] == 25 and result["predictor"] == "cv"
     # The same numbers as scoring the first 25 windows of the file directly.
-    scenes = load_windows(select_files(data_dir, [SLICE]))[np.arange(25)]
-    metrics = DisplacementMetrics()
-    prediction = ConstantVelocity().predict(scenes.observation())
-    metrics.update(
-        prediction, scenes.future, scenes.future_mask, scenes.future_category, scenes.considered
-    )
-    for key, value in metrics.result().items():
-        assert result[key] == pytest.approx(value, rel=1e-9), key
+    assert_same_scores(result, direct_result(data_dir, ConstantVelocity(), [SLICE], limit=25))
     printed_wsade = float(printed[1].split()[2])
     assert printed_wsade == pytest.approx(result["WSADE"], abs=5e-5)
     assert [p.name for p in tmp_path.iterdir()] == ["cv.json"]  # no temporary file left
@@ -87,7 +97,36 @@ def test_user_predictor_by_module_and_class(
     assert main(args) == 0
     result = json.loads(out.read_text())
     assert result["predictor"] == "cli_user_predictor:StandStill" and result["windows"] == 25
-    assert result["WSADE"] > 0
+    from cli_user_predictor import StandStill
+
+    assert_same_scores(result, direct_result(data_dir, StandStill(), [SLICE], limit=25))
+    assert (
+        result["WSADE"] != direct_result(data_dir, ConstantVelocity(), [SLICE], limit=25)["WSADE"]
+    )
+
+
+def test_split_stride_and_checkpoint_choose_what_is_scored(data_dir: Path, tmp_path: Path) -> None:
+    from s2t_gym.data.splits import VALIDATION_FILES
+    from s2t_gym.predictors import make_predictor
+
+    out = tmp_path / "scores.json"
+    common = ["evaluate", "--data-dir", str(data_dir), "--quiet", "--json", str(out)]
+    assert main([*common, "--predictor", "cv", "--split", "validation"]) == 0
+    result = json.loads(out.read_text())
+    assert result["windows"] == 722
+    assert_same_scores(result, direct_result(data_dir, ConstantVelocity(), list(VALIDATION_FILES)))
+    assert main([*common, "--predictor", "cv", "--files", SLICE, "--stride", "3"]) == 0
+    result = json.loads(out.read_text())
+    assert_same_scores(result, direct_result(data_dir, ConstantVelocity(), [SLICE], stride=3))
+    assert result["windows"] == len(load_windows(select_files(data_dir, [SLICE]), 3).history)
+    window = ["--predictor", "s2tnet", "--files", SLICE, "--max-windows", "4"]
+    assert main([*common, *window, "--checkpoint", "heldout"]) == 0
+    heldout = json.loads(out.read_text())
+    assert_same_scores(
+        heldout, direct_result(data_dir, make_predictor("s2tnet", "heldout"), [SLICE], limit=4)
+    )
+    assert main([*common, *window]) == 0
+    assert json.loads(out.read_text())["WSADE"] != heldout["WSADE"]  # the shipped default
 
 
 BAD_ARGUMENTS = {

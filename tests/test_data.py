@@ -69,6 +69,18 @@ def test_validation_split_names_real_files(data_dir: Path) -> None:
     assert [p.name for p in stems] == list(VALIDATION_FILES)
 
 
+def test_a_training_file_name_is_not_shadowed_by_a_file_of_the_working_folder(
+    data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    name = VALIDATION_FILES[0]
+    (tmp_path / name).write_text(GOOD_LINE + "\n")
+    own = tmp_path / "my_recording.txt"
+    own.write_text(GOOD_LINE + "\n")
+    monkeypatch.chdir(tmp_path)
+    chosen = select_files(data_dir, [name, str(own)])
+    assert chosen == [data_dir / "prediction_train" / name, own]
+
+
 def _lookup(raw: np.ndarray, frames: np.ndarray, objects: np.ndarray) -> np.ndarray:
     """Indices of the raw rows for (frame, object) pairs; every pair must exist."""
     scale = int(raw[:, 1].max()) + 1
@@ -215,6 +227,39 @@ def test_windows_across_a_long_gap_have_finite_offsets(tmp_path: Path) -> None:
     assert not batch.considered[empty].any()
 
 
+def test_a_frame_id_far_beyond_the_rest_is_an_error(tmp_path: Path) -> None:
+    """A mistyped frame id must not cut thousands of empty windows (nor fill the memory)."""
+    path = tmp_path / "typo.txt"
+    frames = [*range(20), 5000]
+    path.write_text("\n".join(f"{f} 1 1 {f % 100}.0 3.0 0 4 2 1.5 0" for f in frames) + "\n")
+    message = "no row between frames 19 and 5000, a gap of 4980 frames; check the field frame_id"
+    with pytest.raises(DataFormatError, match=f"{path}: {message} of the rows at frame 5000"):
+        make_windows(read_sequence(path))
+
+
+def test_columns_of_the_wrong_shape_are_named() -> None:
+    columns = {
+        "frame_id": np.arange(4),
+        "object_id": np.ones(4),
+        "object_type": np.ones(4),
+        "position": np.zeros((4, 2)),
+        "length": np.full(4, 4.0),
+        "width": np.full(4, 2.0),
+        "heading": np.zeros(4),
+    }
+    assert Sequence.from_columns("sim", **columns).num_rows == 4
+    with pytest.raises(
+        ValueError, match=r"sim: column position has shape \(2, 4\), expected \(4, 2\)"
+    ):
+        Sequence.from_columns("sim", **{**columns, "position": np.zeros((2, 4))})
+    with pytest.raises(ValueError, match=r"sim: column length has shape \(5,\), expected \(4,\)"):
+        Sequence.from_columns("sim", **{**columns, "length": np.ones(5)})
+    with pytest.raises(
+        ValueError, match=r"sim: column frame_id has shape \(4, 1\), expected \(R,\)"
+    ):
+        Sequence.from_columns("sim", **{**columns, "frame_id": np.zeros((4, 1))})
+
+
 BAD_LINES = {
     "wrong column count": ("10 8 1 1.5 2.5 0.0 4.0 2.0 1.5", "expected 10 fields"),
     "non-numeric field": ("10 8 1 1.5 abc 0.0 4.0 2.0 1.5 0.25", "field y: 'abc' is not a number"),
@@ -222,6 +267,12 @@ BAD_LINES = {
     "infinite value": ("10 8 1 inf 2.5 0.0 4.0 2.0 1.5 0.2", "field x: inf is not finite"),
     "unknown type": ("10 8 6 1.5 2.5 0.0 4.0 2.0 1.5 0.25", "field object_type: unknown type 6"),
     "non-integer id": ("10 8.5 1 1.5 2.5 0.0 4.0 2.0 1.5 0.25", "field object_id: 8.5 is not an"),
+    "negative length": ("10 8 1 1.5 2.5 0.0 -4.0 2.0 1.5 0.25", "field length: -4.0 is negative"),
+    "negative width": ("10 8 1 1.5 2.5 0.0 4.0 -2.0 1.5 0.25", "field width: -2.0 is negative"),
+    "heading in degrees": (
+        "10 8 1 1.5 2.5 0.0 4.0 2.0 1.5 270",
+        "field heading: 270.0 is beyond 2 pi; headings are radians",
+    ),
     "duplicate row": (
         "10 7 2 9.5 2.5 0.0 4.0 2.0 1.5 0.25",
         "duplicate row for frame 10, object 7",

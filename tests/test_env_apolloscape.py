@@ -91,11 +91,21 @@ def test_seeded_resets_draw_files_from_the_rng(env):
 @pytest.mark.parametrize(
     ("action", "message"),
     [
-        (np.zeros((127, 6, 2), np.float32), r"expected shape \(128, 6, 2\).*got \(127, 6, 2\)"),
-        (np.zeros((128, 6), np.float32), r"expected shape \(128, 6, 2\)"),
-        (np.full((128, 6, 2), np.nan, np.float32), r"non-finite value nan at index \(0, 0, 0\)"),
-        (np.where(np.arange(1536).reshape(128, 6, 2) == 7, np.inf, 0.0), r"inf at index"),
-        (np.array([["a", "b"]]), r"expected a float array of shape \(128, 6, 2\)"),
+        (np.zeros((127, 6, 2), np.float32), r"shape \(128, 6, 2\).*got shape \(127, 6, 2\)"),
+        (np.zeros((128, 6), np.float32), r"shape \(128, 6, 2\).*got shape \(128, 6\)"),
+        (np.full((128, 6, 2), np.nan, np.float32), r"value nan at index \(0, 0, 0\)"),
+        (
+            np.where(np.arange(1536).reshape(128, 6, 2) == 7, np.inf, 0.0),
+            r"inf at index \(0, 3, 1\)",
+        ),
+        (
+            np.where(np.arange(1536).reshape(128, 6, 2) == 2, 1e39, 0.0),
+            r"1e\+39 at index \(0, 1, 0\), not a finite float32",
+        ),
+        (np.array([["a", "b"]]), r"expected a float array of shape \(128, 6, 2\).*got dtype <U1"),
+        (np.zeros((128, 6, 2), bool), r"got dtype bool"),
+        (np.zeros((128, 6, 2), complex), r"got dtype complex128"),
+        ([[1.0], [1.0, 2.0]], r"expected a float array of shape \(128, 6, 2\).*got list"),
     ],
 )
 def test_bad_actions_raise_naming_the_shape(env, action, message):

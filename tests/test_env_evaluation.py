@@ -121,6 +121,10 @@ def test_bad_arguments_raise(data_dir):
         evaluate("cv", data_dir=data_dir, strides=2)
     with pytest.raises(TypeError, match="episodes must be a list of names"):
         evaluate("cv", data_dir=data_dir, episodes=FILES[0])
+    with pytest.raises(ValueError, match="episodes is empty; pass None to play every episode"):
+        evaluate("cv", data_dir=data_dir, episodes=[])
+    with pytest.raises(ValueError, match=rf"episodes \['{FILES[0]}'\] are named more than once"):
+        evaluate("cv", data_dir=data_dir, episodes=[FILES[0], FILES[1], FILES[0]])
 
 
 def test_a_run_missing_a_category_warns_that_wsade_is_nan(data_dir, caplog):
@@ -151,3 +155,19 @@ def test_weights_recorded_on_another_scenario_are_flagged():
     with pytest.warns(UserWarning, match="trained on highway-fast-v0 traffic, not merge-v0"):
         evaluate(s2tnet, source="highway", scenario="merge-v0", episodes=1, max_windows=1,
                  max_frames=12, progress=False)  # fmt: skip
+    apolloscape = s2t_gym.make_predictor("grip", "apolloscape")
+    message = r"trained on other traffic \(result_\d+_\d+_frame.txt, ...\), not highway-fast-v0's"
+    with pytest.warns(UserWarning, match=message):
+        evaluate(apolloscape, source="highway", episodes=1, max_windows=1, max_frames=12,
+                 progress=False)  # fmt: skip
+
+
+def test_a_learned_predictor_named_for_a_highway_env_gets_the_highway_weights():
+    env = gym.make("s2t_gym/HighwayPrediction-v0", max_frames=13)
+    by_name = evaluate("s2tnet", env, episodes=1, progress=False).result()
+    highway = evaluate(s2t_gym.make_predictor("s2tnet", "highway"), env, episodes=1, progress=False)
+    apolloscape = evaluate(
+        s2t_gym.make_predictor("s2tnet", "apolloscape"), env, episodes=1, progress=False
+    )
+    for key in ("ADEv", "FDEv"):  # highway traffic holds vehicles only
+        assert by_name[key] == highway.result()[key] != apolloscape.result()[key]

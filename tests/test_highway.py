@@ -122,15 +122,16 @@ def test_vehicles_spawned_mid_episode_get_new_ids() -> None:
     assert np.all(np.diff(first_frame[np.argsort(ids)]) >= 0)
 
 
-def test_tracker_gives_a_new_id_to_a_new_object_at_a_reused_address() -> None:
+def test_tracker_gives_a_new_id_to_a_vehicle_that_arrives_as_another_leaves() -> None:
+    """Were the leaver freed on leaving, CPython would hand its address to the newcomer (an
+    object of the same size), and a lookup by ``id()`` would give the newcomer its id."""
     tracker = VehicleTracker()
     a, b = object(), object()
     assert tracker.ids([a, b]).tolist() == [1, 2]
-    assert tracker.ids([b]).tolist() == [2]
     del a
-    # CPython hands the freed address to the next object of the same size.
     c = object()
     assert tracker.ids([c, b]).tolist() == [3, 2]
+    assert tracker.ids([c]).tolist() == [3]
 
 
 def test_long_vehicles_are_big_vehicles() -> None:

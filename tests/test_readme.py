@@ -25,7 +25,9 @@ def test_the_example_runs(
     exec(compile(examples[0], "README.md", "exec"), {"__name__": "readme_example"})
     lines = capsys.readouterr().out.splitlines()
     assert "result_" in lines[0] and "reward" in lines[0]
-    assert lines[1].startswith("cv {'WSADE': ") and lines[2].startswith("still {'WSADE': ")
+    # The constant-velocity row of Table 1 on the held-out files (benchmarks/RESULTS.md).
+    assert lines[1] == "cv {'WSADE': 1.2, 'ADEv': 2.075, 'ADEp': 0.646, 'ADEb': 1.864}"
+    assert lines[2].startswith("still {'WSADE': ")
 
 
 def test_the_two_set_up_commands_are_make_targets_and_ci_runs_the_tests() -> None:

@@ -391,21 +391,25 @@ def test_rotation_averaging_keeps_an_equivariant_model(scenes):
     np.testing.assert_allclose(predictor.predict(scenes.observation()), expected, atol=1e-3)
 
 
-def test_shipped_weights_beat_constant_velocity(data_dir):
-    """The packaged model beats constant velocity on a file of the validation split."""
-    if not S2TNetPredictor.shipped_weights().is_file():
-        pytest.fail(f"{S2TNetPredictor.shipped_weights()}: the shipped weights are missing")
+@pytest.mark.parametrize("weights", ["apolloscape", "heldout"])
+def test_shipped_weights_beat_constant_velocity(data_dir, weights):
+    """Both packaged models beat constant velocity on a file of the validation split: one
+    the held-out weights never saw, the other a file the apolloscape weights learned."""
+    if not S2TNetPredictor.shipped_weights(weights).is_file():
+        pytest.fail(f"{S2TNetPredictor.shipped_weights(weights)}: the shipped weights are missing")
     from s2t_gym.data.splits import VALIDATION_FILES
     from s2t_gym.metrics import DisplacementMetrics
 
+    predictor = make_predictor("s2tnet", weights)
+    assert weights == "apolloscape" or not set(VALIDATION_FILES) & set(predictor.train_files)
     windows = load_windows(select_files(data_dir, VALIDATION_FILES[:1]), stride=2)
     scores = {}
-    for name in ("cv", "s2tnet"):
+    for name, model in (("cv", make_predictor("cv")), ("s2tnet", predictor)):
         metrics = DisplacementMetrics()
-        prediction = make_predictor(name).predict(windows.observation())
-        metrics.update_scenes(prediction, windows)
-        scores[name] = metrics.result()["WSADE"]
-    assert scores["s2tnet"] < scores["cv"]
+        metrics.update_scenes(model.predict(windows.observation()), windows)
+        scores[name] = metrics.result()
+    assert scores["s2tnet"]["WSADE"] < scores["cv"]["WSADE"]
+    assert scores["s2tnet"]["WSFDE"] < scores["cv"]["WSFDE"]
 
 
 def test_shipped_weights_by_name(tmp_path, monkeypatch):

@@ -124,6 +124,18 @@ def test_features_are_cv_futures_in_the_ego_frame() -> None:
         np.testing.assert_allclose(observation["predicted_future"][row], expected, atol=2e-3)
 
 
+def test_normalised_features_are_the_metres_over_max_distance_clipped_to_two() -> None:
+    features = {}
+    for normalize in (False, True):
+        env = wrapped(num_vehicles=4, max_distance=40.0, normalize=normalize)
+        env.reset(seed=2)
+        for _ in range(7):
+            observation, *_ = env.step(IDLE)
+        features[normalize] = observation["predicted_future"]
+    assert np.abs(features[False]).max() > 1.0  # metres, not units of 40 m
+    np.testing.assert_allclose(features[True], np.clip(features[False] / 40.0, -2, 2), rtol=1e-6)
+
+
 def test_online_scores_are_the_metric_of_the_window_three_seconds_back() -> None:
     sequence = record_episode("highway-fast-v0", seed=4, ego_policy="idle", max_frames=12)
     window = make_windows(sequence)[0]  # history frames 0..5, future 6..11

@@ -84,21 +84,43 @@ class Sequence:
         width: np.ndarray,
         heading: np.ndarray,
     ) -> Sequence:
-        """Build a sequence from in-memory columns (e.g. a simulator), validated like a file."""
+        """Build a sequence from in-memory columns (e.g. a simulator), validated like a file.
+
+        ``position`` is (R, 2); every other column is (R,).
+        """
+        columns = {
+            "frame_id": frame_id,
+            "object_id": object_id,
+            "object_type": object_type,
+            "length": length,
+            "width": width,
+            "heading": heading,
+        }
+        columns = {key: np.asarray(value, np.float64) for key, value in columns.items()}
+        rows = columns["frame_id"].shape[0] if columns["frame_id"].ndim == 1 else -1
+        position = np.asarray(position, np.float64)
+        for key, value in {**columns, "position": position}.items():
+            expected = (rows, 2) if key == "position" else (rows,)
+            if rows < 0 or value.shape != expected:
+                raise ValueError(
+                    f"{name}: column {key} has shape {value.shape}, expected "
+                    f"{expected if rows >= 0 else '(R,)'} (R rows, one per frame and object)"
+                )
+        zeros = np.zeros(rows)
         table = np.column_stack(
             [
-                np.asarray(frame_id, np.float64),
-                np.asarray(object_id, np.float64),
-                np.asarray(object_type, np.float64),
-                np.asarray(position, np.float64).reshape(-1, 2),
-                np.zeros(len(frame_id)),
-                np.asarray(length, np.float64),
-                np.asarray(width, np.float64),
-                np.zeros(len(frame_id)),
-                np.asarray(heading, np.float64),
+                columns["frame_id"],
+                columns["object_id"],
+                columns["object_type"],
+                position,
+                zeros,
+                columns["length"],
+                columns["width"],
+                zeros,
+                columns["heading"],
             ]
         )
-        return _sequence_from_table(name, table, np.arange(1, len(table) + 1))
+        return _sequence_from_table(name, table, np.arange(1, rows + 1))
 
 
 def _parse_error(path: str, line_number: int, message: str) -> DataFormatError:
@@ -166,6 +188,21 @@ def _sequence_from_table(name: str, table: np.ndarray, numbers: np.ndarray) -> S
             f"field object_type: unknown type {object_type[unknown[0]]}, expected one of "
             f"{', '.join(map(str, CATEGORIES))}",
         )
+    for column in (6, 7):
+        negative = np.flatnonzero(table[:, column] < 0)
+        if negative.size:
+            raise _parse_error(
+                name,
+                int(numbers[negative[0]]),
+                f"field {COLUMNS[column]}: {table[negative[0], column]} is negative",
+            )
+    turned = np.flatnonzero(np.abs(table[:, 9]) > 2 * np.pi)
+    if turned.size:
+        raise _parse_error(
+            name,
+            int(numbers[turned[0]]),
+            f"field heading: {table[turned[0], 9]} is beyond 2 pi; headings are radians",
+        )
     frame_id = table[:, 0].astype(np.int64)
     object_id = table[:, 1].astype(np.int64)
     key = np.stack([frame_id, object_id], axis=1)
@@ -232,17 +269,20 @@ def train_files(data_dir: str | os.PathLike[str] | None = None) -> list[Path]:
 def select_files(
     data_dir: str | os.PathLike[str] | None, names: Iterable[str] | None = None
 ) -> list[Path]:
-    """Training files by name (``result_9048_1_frame.txt`` or its stem), or all of them."""
+    """Training files by name (``result_9048_1_frame.txt`` or its stem), or all of them.
+
+    A name that is not a training file's is read as a path to a file of one's own.
+    """
     files = train_files(data_dir)
     if names is None:
         return files
     by_name = {f.name: f for f in files} | {f.stem: f for f in files}
     chosen = []
     for name in names:
-        if Path(name).is_file():
-            chosen.append(Path(name))
-        elif name in by_name:
+        if name in by_name:
             chosen.append(by_name[name])
+        elif Path(name).is_file():
+            chosen.append(Path(name))
         else:
             raise FileNotFoundError(
                 f"{name}: no such training sequence; names look like {files[0].name}"
@@ -262,12 +302,9 @@ def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> S
     """Cut windows out of a sequence; ``window_frames`` is (W, WINDOW_STEPS) frame ids."""
     objects, object_index = np.unique(sequence.object_id, return_inverse=True)
     num_frames = int(max(sequence.frame_id.max(), window_frames.max()) - frame_base + 1)
-    grid = np.full((num_frames + 1, objects.size), -1, np.int64)
+    grid = np.full((num_frames, objects.size), -1, np.int64)
     grid[sequence.frame_id - frame_base, object_index] = np.arange(sequence.num_rows)
-    # Frame ids outside the file point at the last (all-missing) grid row.
-    frame_rows = window_frames - frame_base
-    frame_rows = np.where((frame_rows >= 0) & (frame_rows < num_frames), frame_rows, num_frames)
-    rows = grid[frame_rows]  # (W, WINDOW_STEPS, M)
+    rows = grid[window_frames - frame_base]  # (W, WINDOW_STEPS, M)
     in_history = (rows[:, :HISTORY_STEPS] >= 0).any(axis=1)  # (W, M)
     width = max(int(in_history.sum(axis=1).max()), 1)
     # Stable sort puts each window's agents first, in order of object id.
@@ -280,8 +317,7 @@ def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> S
     history_mask = present[:, :, :HISTORY_STEPS]
     future_mask = present[:, :, HISTORY_STEPS:]
     position = sequence.position[safe]  # (W, N, T, 2)
-    last = history_mask[:, :, -1]
-    weights = last
+    weights = history_mask[:, :, -1]
     offset = np.zeros((rows.shape[0], 2))
     count = weights.sum(axis=1)
     has_any = count > 0
@@ -329,11 +365,22 @@ def make_windows(sequence: Sequence, stride: int = 1) -> SceneBatch:
     """Every window of 6 history + 6 future consecutive frames, starting every ``stride`` frames.
 
     Windows are cut over the file's frame-id range, so every window has all twelve frames;
-    a file shorter than twelve frames gives an empty batch.
+    a file shorter than twelve frames gives an empty batch. A gap in the frame ids longer
+    than the file's count of frames is a ``DataFormatError``.
     """
     if stride < 1:
         raise ValueError(f"stride must be a positive integer, got {stride}")
-    first, last = int(sequence.frame_id.min()), int(sequence.frame_id.max())
+    frames = np.unique(sequence.frame_id)
+    # A gap of more frames than the file has is a mistyped frame_id rather than a pause in
+    # the recording: windowing it would cut windows of nothing all across it.
+    gaps = np.flatnonzero(np.diff(frames) - 1 > max(frames.size, WINDOW_STEPS))
+    if gaps.size:
+        before, after = frames[gaps[0]], frames[gaps[0] + 1]
+        raise DataFormatError(
+            f"{sequence.name}: no row between frames {before} and {after}, a gap of "
+            f"{after - before - 1} frames; check the field frame_id of the rows at frame {after}"
+        )
+    first, last = int(frames[0]), int(frames[-1])
     starts = np.arange(first, last - WINDOW_STEPS + 2, stride)
     frames = starts[:, None] + np.arange(WINDOW_STEPS)[None, :]
     if frames.size == 0:

@@ -290,23 +290,25 @@ def episode_name(scenario: str, seed: int) -> str:
 
 
 def warn_if_not_trained_on(predictor: object, scenario: str) -> None:
-    """Warn where a predictor's training files are recordings of other scenarios only.
+    """Warn where a predictor's training files are none of ``scenario``'s recordings.
 
     Weights learned on one scenario's traffic can predict another's worse than constant
     velocity (S2TNet's highway-fast weights on roundabout-v0 and intersection-v0, see
-    ``benchmarks/RESULTS.md``). Predictors without recorded training files pass silently.
+    ``benchmarks/RESULTS.md``); ApolloScape's weights have never seen highway speeds.
+    Predictors without recorded training files pass silently.
     """
     files = getattr(predictor, "train_files", None) or ()
     scenarios = sorted({name.partition("_seed")[0] for name in files if "_seed" in name})
-    if scenarios and scenario not in scenarios:
-        warnings.warn(
-            f"the {getattr(predictor, 'name', 'predictor')} weights were trained on "
-            f"{', '.join(scenarios)} traffic, not {scenario}'s, where they may predict worse "
-            f"than constant velocity; pass weights trained on it (S2TNet ships `highway-mix`, "
-            f"see the README) or make them with `s2t-gym record --scenario {scenario}` and "
-            "`s2t-gym train`",
-            stacklevel=3,
-        )
+    if not files or scenario in scenarios:
+        return
+    learned = f"{', '.join(scenarios)} traffic" if scenarios else f"other traffic ({files[0]}, ...)"
+    warnings.warn(
+        f"the {getattr(predictor, 'name', 'predictor')} weights were trained on {learned}, "
+        f"not {scenario}'s, where they may predict worse than constant velocity; pass weights "
+        f"trained on it (S2TNet ships `highway-mix`, see the README) or make them with "
+        f"`s2t-gym record --scenario {scenario}` and `s2t-gym train`",
+        stacklevel=3,
+    )
 
 
 def record_episode(

@@ -41,7 +41,7 @@ class SceneBatch:
     """A padded batch of ``B`` scenes with up to ``N`` agents each.
 
     Agents of a scene are those observed in at least one history frame; they fill slots
-    ``0 .. n-1`` in order of first appearance, the rest of the slots are padding.
+    ``0 .. n-1`` in order of object id, the rest of the slots are padding.
     """
 
     history: np.ndarray

@@ -13,6 +13,7 @@ from gymnasium.error import ResetNeeded
 
 from s2t_gym.data.scenes import (
     CATEGORIES,
+    FEATURES,
     FUTURE_STEPS,
     HISTORY_STEPS,
     NUM_FEATURES,
@@ -275,7 +276,8 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             value = windows.history[b, agent, t, feature]
             raise ValueError(
                 f"{windows.source[b]}: window {b}, agent {windows.agent_id[b, agent]}, history "
-                f"frame {t}: feature {feature} = {value} is outside the observation bounds "
+                f"frame {t}: feature {FEATURES[feature]} = {value} is outside the observation "
+                f"bounds "
                 f"[{space.low[agent, t, feature]}, {space.high[agent, t, feature]}]"
                 + (" (raise position_limit)" if feature < 2 else "")
             )
@@ -310,26 +312,23 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
     def _check_action(self, action: np.ndarray) -> np.ndarray:
         shape = self.action_space.shape
+        expected = f"a float array of shape {shape} (max_agents, future frames, x y)"
         try:
-            prediction = np.asarray(action, dtype=np.float32)
-        except (TypeError, ValueError) as error:
+            raw = np.asarray(action)
+        except (TypeError, ValueError, RuntimeError) as error:
+            raise ValueError(f"action: expected {expected}, got {type(action).__name__}") from error
+        if raw.dtype.kind not in "iuf":
+            raise ValueError(f"action: expected {expected}, got dtype {raw.dtype}")
+        if raw.shape != shape:
+            raise ValueError(f"action: expected {expected}, got shape {raw.shape}")
+        representable = np.isfinite(raw) & (np.abs(raw) <= np.finfo(np.float32).max)
+        if not representable.all():
+            index = tuple(int(i) for i in np.argwhere(~representable)[0])
             raise ValueError(
-                f"action: expected a float array of shape {shape} (max_agents, future frames, "
-                f"x y), got {type(action).__name__}"
-            ) from error
-        if prediction.shape != shape:
-            raise ValueError(
-                f"action: expected shape {shape} (max_agents, future frames, x y), "
-                f"got {prediction.shape}"
+                f"action: the {shape} prediction has the value {raw[index]} at index {index}, "
+                "not a finite float32"
             )
-        finite = np.isfinite(prediction)
-        if not finite.all():
-            index = tuple(int(i) for i in np.argwhere(~finite)[0])
-            raise ValueError(
-                f"action: the {shape} prediction has a non-finite value "
-                f"{prediction[index]} at index {index}"
-            )
-        return prediction
+        return raw.astype(np.float32)
 
 
 def _score_info(metrics: DisplacementMetrics) -> dict[str, Any]:

@@ -22,7 +22,7 @@ import pickle
 import warnings
 import zipfile
 from pathlib import Path
-from typing import Any, ClassVar, Self
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
@@ -31,6 +31,9 @@ from torch import nn
 from s2t_gym.atomic import replace_atomically
 from s2t_gym.data.scenes import HEADING, X, Y
 from s2t_gym.predictors.base import Predictor
+
+if TYPE_CHECKING:
+    from typing import Self  # Python 3.11; annotations only, so 3.10 runs without it
 
 WEIGHTS_DIR = Path(__file__).with_name("weights")
 
