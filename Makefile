@@ -16,7 +16,8 @@ PREDICTOR ?= cv
 # 8 held-out ApolloScape sequences instead.
 SOURCE ?= highway
 ifeq ($(SOURCE),apolloscape)
-DEMO_ARGS ?= --predictor $(PREDICTOR) --split validation
+# Learned predictors score them with the weights that never saw them.
+DEMO_ARGS ?= --predictor $(PREDICTOR) --split validation $(if $(filter s2tnet grip,$(PREDICTOR)),--checkpoint heldout)
 else
 DEMO_ARGS ?= --predictor $(PREDICTOR) --source highway --scenario highway-fast-v0 --episodes 3 --seed 0
 endif

@@ -238,7 +238,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         help="for a simulator source: the number of episodes to generate (seeds --seed, +1, ...)",
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="first episode seed of a simulator source"
+        "--seed", type=nonnegative_int, default=0, help="first episode seed of a simulator source"
     )
     parser.add_argument(
         "--scenario", default=None, help="for --source highway: the highway-env scenario id"

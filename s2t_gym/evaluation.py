@@ -8,8 +8,10 @@ each window's prediction to one ``DisplacementMetrics``, so ADE/FDE are means ov
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable, Iterator, Mapping
 from collections.abc import Sequence as SequenceOf
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -100,6 +102,7 @@ def evaluate(
         if isinstance(base.source, HighwaySource):
             warn_if_not_trained_on(predictor, base.source.config.scenario)
         plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)
+        _warn_if_learned(predictor, plan)
         metrics = DisplacementMetrics() if metrics is None else metrics
         bar = tqdm(
             total=total,
@@ -144,6 +147,22 @@ def evaluate(
         )
     logger.info("evaluated %d windows: %s", metrics.windows, metrics.result())
     return metrics
+
+
+def _warn_if_learned(predictor: Predictor, plan: list[dict[str, Any]]) -> None:
+    """Warn where the weights were trained on sequences of the run: its scores are not
+    held-out ones."""
+    learned = {Path(name).stem for name in getattr(predictor, "train_files", None) or ()}
+    named = [kwargs["options"]["episode"] for kwargs in plan if "options" in kwargs]
+    seen = sorted(name for name in named if Path(name).stem in learned)
+    if seen:
+        warnings.warn(
+            f"the {predictor.name or type(predictor).__name__} weights were trained on "
+            f"{len(seen)} of the {len(named)} sequences scored (e.g. {seen[0]}), so the scores "
+            "are not held-out ones; pass weights that never saw them (`heldout` for the "
+            "validation split)",
+            stacklevel=3,
+        )
 
 
 def _episode_plan(

@@ -12,6 +12,7 @@ import ast
 import dataclasses
 import logging
 import os
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -84,7 +85,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="held-out sequences (default: the fixed split, less the recipe's training files; "
         "'none': no validation)",
     )
-    parser.add_argument("--out", required=True, help="checkpoint of the best (or last) model")
+    parser.add_argument(
+        "--out",
+        type=checkpoint_file,
+        required=True,
+        help="checkpoint of the best (or last) model (its folder is made if missing)",
+    )
     parser.add_argument(
         "--minutes",
         type=finite_float,
@@ -104,7 +110,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--device",
         default="cpu",
-        help="cpu (the documented recipe) or cuda (one GPU per process)",
+        choices=("cpu", "cuda"),
+        help="cpu (the documented recipe) or cuda (one GPU per process: the LOCAL_RANK-th)",
     )
     parser.add_argument(
         "--set",
@@ -141,6 +148,13 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                 default=None,
                 help=f"{_HELP[field.name]} ({field.default})",
             )
+
+
+def checkpoint_file(text: str) -> str:
+    """argparse type of ``--out``: a file to write, not a folder (checked before training)."""
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; name the checkpoint file in it")
+    return text
 
 
 def parse_model_settings(cls: type[LearnedPredictor], settings: list[str], base: Any = None) -> Any:
@@ -197,6 +211,8 @@ def run_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
     device = torch.device(args.device)
     if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda: this torch build sees no CUDA GPU; use --device cpu")
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     if world > 1 and not dist.is_initialized():

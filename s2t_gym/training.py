@@ -33,7 +33,7 @@ import torch.distributed as dist
 from torch import nn
 
 from s2t_gym.data.scenes import SceneBatch
-from s2t_gym.metrics import CATEGORY_WEIGHTS, DisplacementMetrics
+from s2t_gym.metrics import CATEGORY_TYPES, CATEGORY_WEIGHTS, DisplacementMetrics
 from s2t_gym.predictors.base import predictor_class
 from s2t_gym.predictors.learned import (
     LearnedPredictor,
@@ -49,8 +49,6 @@ logger = logging.getLogger(__name__)
 LOSSES = ("l2", "mse", "l1")
 TARGETS = ("positions", "displacements")
 SCHEDULES = ("noam", "constant")
-# Metric category of each object type: 1, 2 vehicle; 3 pedestrian; 4 bicycle; 5 not scored.
-_METRIC_CATEGORY = {1: "v", 2: "v", 3: "p", 4: "b"}
 
 
 @dataclass
@@ -147,6 +145,15 @@ class TrainConfig:
                 raise ValueError(
                     f"TrainConfig.{name}: expected at least 1, got {getattr(self, name)}"
                 )
+        for name in ("lr", "lr_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if not self.grad_clip >= 0:
+            raise ValueError(
+                f"TrainConfig.grad_clip: expected >= 0 (0: no clipping), got {self.grad_clip}"
+            )
+        if self.val_rotations < 1:
+            raise ValueError(f"TrainConfig.val_rotations: expected >= 1, got {self.val_rotations}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(
                 f"TrainConfig.ema_decay: expected 0 <= decay < 1, got {self.ema_decay}"
@@ -283,11 +290,11 @@ def category_weights(windows: SceneBatch) -> torch.Tensor:
     scored = windows.future_mask & windows.considered[:, :, None]
     types = windows.future_category[scored]
     counts = np.bincount(types, minlength=6).astype(np.float64)
-    share = {c: counts[[t for t, m in _METRIC_CATEGORY.items() if m == c]].sum() for c in "vpb"}
     weights = np.zeros(6)
-    for t, c in _METRIC_CATEGORY.items():
-        if share[c]:
-            weights[t] = CATEGORY_WEIGHTS[c] / share[c]
+    for c, types in CATEGORY_TYPES.items():
+        share = counts[list(types)].sum()
+        if share:
+            weights[list(types)] = CATEGORY_WEIGHTS[c] / share
     weights *= counts.sum() / max((weights * counts).sum(), 1e-12)
     return torch.tensor(weights, dtype=torch.float32)
 
@@ -299,26 +306,26 @@ def trajectory_loss(
     weights: torch.Tensor | None,
 ) -> torch.Tensor:
     """Masked loss over the considered agents' known future points; (B, N, 6, 2) prediction."""
-    future, mask = batch["future"], batch["future_mask"]
-    considered = batch["history_mask"][:, :, -1]
-    weight = (mask & considered[..., None]).float()  # (B, N, 6)
-    if weights is not None:
-        weight = weight * weights[batch["future_category"]]
+    future = batch["future"]
+    scored = batch["future_mask"] & batch["history_mask"][:, :, -1:]  # (B, N, 6)
     diff = prediction - future  # (B, N, 6, 2)
     if config.target == "displacements":
         last = batch["history"][:, :, -1:, :2]  # (B, N, 1, 2)
         step_pred = prediction - torch.cat([last, prediction[:, :, :-1]], dim=2)
         step_true = future - torch.cat([last, future[:, :, :-1]], dim=2)
         diff = step_pred - step_true
-        known_before = torch.cat([considered[..., None], mask[:, :, :-1]], dim=2)
-        weight = weight * known_before
+        # A step is known where the point before it is too.
+        scored = scored & torch.cat([scored[:, :, :1], scored[:, :, :-1]], dim=2)
+    weight = scored.float()
+    if weights is not None:
+        weight = weight * weights[batch["future_category"]]
     if config.loss == "l2":
         per_point = (diff.pow(2).sum(-1) + 1e-9).sqrt()
     elif config.loss == "mse":
         per_point = diff.pow(2).sum(-1)
     else:
         per_point = diff.abs().sum(-1)
-    return (per_point * weight).sum() / (mask & considered[..., None]).sum().clamp(min=1)
+    return (per_point * weight).sum() / scored.sum().clamp(min=1)
 
 
 def augment(
@@ -403,6 +410,10 @@ def optimizer_step(
     trained.train()
     prediction = trained(batch["history"], batch["history_mask"], batch["category"])
     loss = trajectory_loss(prediction, batch, config, weights)
+    if not loss.requires_grad:
+        # No agent left to predict (all removed at random): nothing to learn, but backward
+        # must run, as DDP's other processes wait for this one's gradients.
+        loss = loss + sum(0.0 * p.sum() for p in trained.parameters())
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if config.grad_clip:
@@ -449,6 +460,13 @@ def _differences(saved: dict[str, Any], current: dict[str, Any], ignore: tuple[s
     ]
 
 
+def _brief(value: Any) -> str:
+    """A setting for an error message: lists by their length and first items."""
+    if isinstance(value, list) and len(value) > 3:
+        return f"{len(value)} files ({', '.join(map(str, value[:2]))}, ...)"
+    return repr(value)
+
+
 def train(
     predictor_name: str,
     train_windows: SceneBatch,
@@ -484,6 +502,14 @@ def train(
     distributed = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
 
+    train_files = sorted({Path(str(source)).name for source in train_windows.source})
+    if val_windows is not None:
+        shared = sorted(set(train_files) & {Path(str(s)).name for s in val_windows.source})
+        if shared:
+            raise ValueError(
+                f"the files {shared} are both trained on and validated on, so validation would "
+                "pick weights by data they learned; validate on other files (or on none)"
+            )
     device = torch.device(device)
     torch.manual_seed(config.seed)
     model = cls.model_class(model_config).to(device)
@@ -499,10 +525,17 @@ def train(
         # Fields added to either config after a run started take their defaults there.
         saved = {**dataclasses.asdict(TrainConfig()), **state["train_config"]}
         # A run may be lengthened, or its final decay changed, where the steps already taken
-        # keep their rates: it then goes on as a run started with the new settings would.
+        # keep their rates: its weights then go on as a run started with the new settings
+        # would (its validations stay at the old schedule's steps).
         changed = _differences(saved, dataclasses.asdict(config), ("steps", "decay_steps"))
         saved_model = {**dataclasses.asdict(cls.config_class()), **state["config"]}
         changed += _differences(saved_model, dataclasses.asdict(model_config), ())
+        # States saved before the files and processes were recorded resume unchecked.
+        for key, current in (("train_files", train_files), ("processes", world)):
+            if state.get(key, current) != current:
+                changed.append(f"{key}: {_brief(state[key])} -> {_brief(current)}")
+        if state["predictor"] != cls.name:
+            changed.insert(0, f"predictor: {state['predictor']!r} -> {cls.name!r}")
         before = TrainConfig(**{f.name: saved[f.name] for f in dataclasses.fields(TrainConfig)})
         if any(
             noam_rate(s, before, d_model) != noam_rate(s, config, d_model)
@@ -512,7 +545,7 @@ def train(
                 f"the rate of steps already taken (steps {before.steps} -> {config.steps}, "
                 f"decay_steps {before.decay_steps} -> {config.decay_steps})"
             )
-        if state["predictor"] != cls.name or changed:
+        if changed:
             raise ValueError(f"{state_path}: cannot resume, the run's settings differ: {changed}")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
@@ -527,7 +560,6 @@ def train(
     else:
         trained = model
     data = WindowSet(train_windows)
-    train_files = sorted({Path(str(source)).name for source in train_windows.source})
     validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
     weights = category_weights(data.windows).to(device) if config.category_weights else None
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
@@ -549,6 +581,8 @@ def train(
             "ema": ema.state_dict() if ema is not None else None,
             "step": step,
             "summary": summary,
+            "train_files": train_files,
+            "processes": world,
         }
         save_checkpoint(state_path, state)
 
@@ -577,6 +611,26 @@ def train(
                 scores=scores,
             )
 
+    def validate_and_publish() -> None:
+        final = ema if ema is not None else model
+        scores = validate(cls(model_config, final, config.val_rotations), validation)
+        summary["history"].append(
+            {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
+        )
+        publish(scores)
+        logger.info(
+            "step %d loss %.4f val WSADE %.4f WSFDE %.4f %s %.4f",
+            step,
+            loss_value,
+            scores["WSADE"],
+            scores["WSFDE"],
+            SELECTION_KEY,
+            scores[SELECTION_KEY],
+        )
+        if writer is not None:
+            for key in ("WSADE", "WSFDE", "ADEv", "ADEp", "ADEb", SELECTION_KEY):
+                writer.add_scalar(f"val/{key}", scores[key], step)
+
     loss_value = float("nan")
     while step < config.steps:
         if minutes is not None and _out_of_time(started, minutes, distributed):
@@ -603,26 +657,8 @@ def train(
             writer.add_scalar("train/loss", loss_value, step)
             writer.add_scalar("train/lr", noam_rate(step - 1, config, d_model), step)
         if rank == 0:
-            scores = None
             if validation is not None and (step % config.val_every == 0 or step == config.steps):
-                final = ema if ema is not None else model
-                scores = validate(cls(model_config, final, config.val_rotations), validation)
-                summary["history"].append(
-                    {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
-                )
-                publish(scores)
-                logger.info(
-                    "step %d loss %.4f val WSADE %.4f WSFDE %.4f %s %.4f",
-                    step,
-                    loss_value,
-                    scores["WSADE"],
-                    scores["WSFDE"],
-                    SELECTION_KEY,
-                    scores[SELECTION_KEY],
-                )
-                if writer is not None:
-                    for key in ("WSADE", "WSFDE", "ADEv", "ADEp", "ADEb", SELECTION_KEY):
-                        writer.add_scalar(f"val/{key}", scores[key], step)
+                validate_and_publish()
             elif validation is None and step % config.checkpoint_every == 0:
                 publish(None)
             if step % config.checkpoint_every == 0 or step == config.steps:
@@ -637,6 +673,8 @@ def train(
     if rank == 0:
         if validation is None:
             publish(None)
+        elif not summary["history"] or summary["history"][-1]["step"] != step:
+            validate_and_publish()  # stopped by the clock between validations
         save_state()
         bar.close()
         if writer is not None:

@@ -137,6 +137,11 @@ BAD_ARGUMENTS = {
     "nan gate": (["--fail-above", "nan"], "--fail-above: expected a finite number"),
     "unknown source": (["--source", "apolloscap"], "Did you mean 'apolloscape'?"),
     "bad data dir": (["--data-dir", "/nonexistent/apolloscape"], "not an ApolloScape folder"),
+    "json folder missing": (
+        ["--json", "/nonexistent/scores.json"],
+        "--json: the folder /nonexistent of /nonexistent/scores.json does not exist",
+    ),
+    "negative seed": (["--seed", "-1"], "--seed: expected an integer >= 0, got -1"),
 }
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -166,8 +168,21 @@ def test_a_learned_predictor_named_for_a_highway_env_gets_the_highway_weights():
     env = gym.make("s2t_gym/HighwayPrediction-v0", max_frames=13)
     by_name = evaluate("s2tnet", env, episodes=1, progress=False).result()
     highway = evaluate(s2t_gym.make_predictor("s2tnet", "highway"), env, episodes=1, progress=False)
-    apolloscape = evaluate(
-        s2t_gym.make_predictor("s2tnet", "apolloscape"), env, episodes=1, progress=False
-    )
+    with pytest.warns(UserWarning, match="trained on other traffic"):
+        apolloscape = evaluate(
+            s2t_gym.make_predictor("s2tnet", "apolloscape"), env, episodes=1, progress=False
+        )
     for key in ("ADEv", "FDEv"):  # highway traffic holds vehicles only
         assert by_name[key] == highway.result()[key] != apolloscape.result()[key]
+
+
+def test_scoring_sequences_the_weights_learned_is_flagged(data_dir):
+    from s2t_gym.data.splits import VALIDATION_FILES
+
+    options = {"data_dir": data_dir, "files": VALIDATION_FILES[:2], "max_windows": 1}
+    learned = s2t_gym.make_predictor("grip", "apolloscape")
+    with pytest.warns(UserWarning, match=r"trained on 2 of the 2 sequences scored .* not held-out"):
+        evaluate(learned, progress=False, **options)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        evaluate(s2t_gym.make_predictor("grip", "heldout"), progress=False, **options)

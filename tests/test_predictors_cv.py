@@ -101,6 +101,24 @@ def test_bad_observations_are_clear_errors() -> None:
         ConstantVelocity().predict({**obs, "history": obs["history"][:, :5]})
     with pytest.raises(ValueError, match="history_mask"):
         ConstantVelocity().predict({**obs, "history_mask": obs["history_mask"][:, :4]})
+    four = observation([(line((0.0, 0.0), (1.0, 0.0)), np.ones(6, bool))] * 4)
+    with pytest.raises(ValueError, match=r"expected shapes \(4, 6\) and \(4,\).*got \(6, 4\)"):
+        ConstantVelocity().predict({**four, "history_mask": four["history_mask"].T})  # 24 values
+    broken = obs["history"].copy()
+    broken[0, 2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"the value nan at observed index \(0, 2, 1\) is not"):
+        ConstantVelocity().predict({**obs, "history": broken})
+
+
+@pytest.mark.parametrize("name", ["cv", "grip", "s2tnet"])
+def test_anything_in_unobserved_entries_leaves_the_forecasts_alone(name: str) -> None:
+    seen = np.array([False, True, True, False, True, True])
+    obs = observation([(line((0.0, 0.0), (1.0, 0.5)), seen), (line((3.0, 1.0), (0.5, 0.0)), seen)])
+    filled = obs["history"].copy()
+    filled[:, ~seen] = np.nan
+    predictor = make_predictor(name, "highway" if name != "cv" else None)
+    expected = predictor.predict(obs)
+    np.testing.assert_array_equal(predictor.predict({**obs, "history": filled}), expected)
 
 
 def test_unknown_name_lists_the_registered_names_and_suggests() -> None:

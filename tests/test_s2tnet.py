@@ -6,6 +6,7 @@ import dataclasses
 import datetime
 import math
 import os
+import re
 import zipfile
 
 import numpy as np
@@ -336,9 +337,42 @@ def test_bad_checkpoints_are_clear_errors(tmp_path, monkeypatch):
     torch.save({"predictor": "s2tnet", "config": {"d_modle": 32}, "model": {}}, unknown)
     with pytest.raises(ValueError, match="d_modle"):
         S2TNetPredictor.load(unknown)
+    good = S2TNetPredictor().checkpoint()
+    broken = {
+        "d_model='x'": ({**good, "config": {"d_model": "x"}}, "S2TNetConfig.d_model: expected int"),
+        "heads=0": ({**good, "config": {"heads": 0}}, "S2TNetConfig.heads: expected at least 1"),
+        "model=1": ({**good, "model": 1}, "'model' is not a state dict"),
+        "rotations='2'": (
+            {**good, "test_rotations": "2"},
+            "test_rotations must be an integer >= 1",
+        ),
+        "rotations=0": ({**good, "test_rotations": 0}, "test_rotations must be an integer >= 1"),
+        "a training state": ({**good, "optimizer": {}}, "a training state, the raw weights"),
+    }
+    for case, (checkpoint, message) in broken.items():
+        path = tmp_path / f"{case}.pt"
+        torch.save(checkpoint, path)
+        with pytest.raises(ValueError, match=f"{re.escape(str(path))}: .*{message}"):
+            S2TNetPredictor.load(path)
     monkeypatch.setattr(learned, "WEIGHTS_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="s2t-gym train --predictor s2tnet"):
         S2TNetPredictor.load()
+
+
+def test_model_settings_are_read_as_their_fields_types():
+    from s2t_gym.train_command import parse_model_settings
+
+    config = parse_model_settings(S2TNetPredictor, ["temporal_encoder=false", "dropout=0"])
+    assert config.temporal_encoder is False and config.dropout == 0.0
+    assert parse_model_settings(S2TNetPredictor, ["agent_frame=True"]).agent_frame is True
+    for setting, message in (
+        ("agent_frame=no", "S2TNetConfig.agent_frame: expected bool, got 'no'"),
+        ("d_model=abc", "S2TNetConfig.d_model: expected int, got 'abc'"),
+        ("heads=0", "S2TNetConfig.heads: expected at least 1, got 0"),
+        ("spatio_temporal_layers=-1", "spatio_temporal_layers: expected at least 1, got -1"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            parse_model_settings(S2TNetPredictor, [setting])
 
 
 def test_compiled_predictions_equal_eager_ones(scenes):

@@ -402,6 +402,56 @@ def test_resume_refuses_changed_settings(tmp_path, windows):
         )
 
 
+def test_resume_refuses_other_training_files(tmp_path, windows, held_out):
+    out = tmp_path / "m.pt"
+    train("s2tnet", windows, None, out, TrainConfig(steps=2, **FAST), SMALL, progress=False)
+    config = TrainConfig(steps=4, **FAST)
+    with pytest.raises(ValueError, match=r"train_files: \['result_9048_3_frame.txt'\] -> \['res"):
+        train("s2tnet", held_out, None, out, config, SMALL, resume=True, progress=False)
+
+
+def test_files_both_trained_on_and_validated_on_are_refused(tmp_path, windows):
+    with pytest.raises(ValueError, match=r"\['result_9048_3_frame.txt'\] are both trained on"):
+        train("s2tnet", windows, windows[np.arange(8)], tmp_path / "m.pt", TrainConfig(**FAST))
+
+
+def test_a_run_stopped_by_the_clock_validates_and_publishes_its_weights(
+    tmp_path, windows, held_out
+):
+    out = tmp_path / "m.pt"
+    config = TrainConfig(steps=100, **FAST)
+    summary = train("s2tnet", windows, held_out, out, config, SMALL, minutes=0, progress=False)
+    assert summary["step"] == 0 and summary["best_step"] == 0
+    assert [entry["step"] for entry in summary["history"]] == [0]
+    assert make_predictor("s2tnet", str(out)).train_files == ["result_9048_3_frame.txt"]
+
+
+def test_a_batch_with_every_agent_removed_still_takes_a_step(windows):
+    model = S2TNet(SMALL)
+    config = TrainConfig(**FAST)
+    batch = WindowSet(windows[np.arange(2)]).batch(np.arange(2))
+    emptied = drop_agents(batch, torch.Generator().manual_seed(0), share=1.0 - 1e-9)
+    assert not emptied["history_mask"].any()
+    before = [p.detach().clone() for p in model.parameters()]
+    loss = optimizer_step(model, make_optimizer(model, config), emptied, config, None, 1e-3)
+    assert float(loss) == 0.0
+    assert all(torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ({"lr": -1.0, "schedule": "constant"}, "TrainConfig.lr: expected > 0, got -1.0"),
+        ({"lr_scale": 0.0}, "TrainConfig.lr_scale: expected > 0"),
+        ({"grad_clip": -1.0}, r"TrainConfig.grad_clip: expected >= 0 \(0: no clipping\)"),
+        ({"val_rotations": 0}, "TrainConfig.val_rotations: expected >= 1"),
+    ],
+)
+def test_settings_that_would_train_backwards_are_refused(setting, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**setting)
+
+
 def test_resume_from_a_state_older_than_a_config_field(tmp_path, windows):
     """A run saved before a config field existed resumes with that field at its default."""
     out = tmp_path / "m.pt"
@@ -562,6 +612,19 @@ def test_cli_train_accepts_zero_where_zero_means_something(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "--predictor", "grip", "--out", "m.pt", "--seed", "-1"])
     assert "--seed: expected an integer >= 0, got -1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("given", "message"),
+    [
+        (["--out", "."], "argument --out: . is a folder; name the checkpoint file in it"),
+        (["--device", "gpu"], "argument --device: invalid choice: 'gpu'"),
+    ],
+)
+def test_cli_train_checks_where_and_on_what_before_training(given, message, capsys):
+    with pytest.raises(SystemExit) as error:
+        main(["train", "--predictor", "s2tnet", "--out", "m.pt", *given])
+    assert error.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_shipped_weights_carry_the_recipe_that_trained_them():

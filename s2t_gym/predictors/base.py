@@ -45,17 +45,26 @@ class Predictor(ABC):
                 f"{NUM_FEATURES}), got {np.shape(observation['history'])}"
             )
         b, n = history.shape[:2]
-        history_mask = np.asarray(observation["history_mask"]).astype(bool).reshape(-1)
-        category = np.asarray(observation["category"]).astype(np.int64).reshape(-1)
-        if history_mask.size != b * n * HISTORY_STEPS or category.size != b * n:
+        history_mask = np.asarray(observation["history_mask"]).astype(bool)
+        category = np.asarray(observation["category"]).astype(np.int64)
+        lead = (b, n) if batched else (n,)
+        if history_mask.shape != (*lead, HISTORY_STEPS) or category.shape != lead:
             raise ValueError(
                 f"observation['history_mask'] and ['category']: expected shapes "
-                f"({b}, {n}, {HISTORY_STEPS}) and ({b}, {n}) to match 'history', got "
-                f"{np.shape(observation['history_mask'])} and {np.shape(observation['category'])}"
+                f"{(*lead, HISTORY_STEPS)} and {lead} to match 'history', got "
+                f"{history_mask.shape} and {category.shape}"
             )
-        prediction = self.predict_batch(
-            history, history_mask.reshape(b, n, HISTORY_STEPS), category.reshape(b, n)
-        )
+        history_mask, category = history_mask.reshape(b, n, HISTORY_STEPS), category.reshape(b, n)
+        bad = ~np.isfinite(history) & history_mask[..., None]
+        if bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"observation['history']: the value {history[index]} at observed index "
+                f"{index if batched else index[1:]} is not finite"
+            )
+        # Unobserved entries may hold anything (NaN included): models see zeros there.
+        history = np.where(history_mask[..., None], history, np.float32(0))
+        prediction = self.predict_batch(history, history_mask, category)
         prediction = np.asarray(prediction, np.float32)
         if prediction.shape != (b, n, FUTURE_STEPS, 2):
             raise RuntimeError(

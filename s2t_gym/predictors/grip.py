@@ -112,17 +112,28 @@ class GripConfig:
     """Size of the category embedding (published=False only)."""
 
     def __post_init__(self) -> None:
-        if self.temporal_kernel % 2 != 1:
-            raise ValueError(f"temporal_kernel must be odd, got {self.temporal_kernel}")
+        if self.temporal_kernel < 1 or self.temporal_kernel % 2 != 1:
+            raise ValueError(
+                f"GripConfig.temporal_kernel: expected an odd size >= 1, got {self.temporal_kernel}"
+            )
         for name in (
             "channels",
             "num_blocks",
             "hidden",
             "gru_layers",
             "num_decoders",
+            "max_agents",
+            "category_embedding",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"GripConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.max_hop < 0 or not self.neighbour_distance >= 0:
+            raise ValueError(
+                f"GripConfig.max_hop and neighbour_distance: expected >= 0, got {self.max_hop} "
+                f"and {self.neighbour_distance}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"GripConfig.dropout: expected a share in [0, 1), got {self.dropout}")
 
     @property
     def num_hops(self) -> int:
@@ -275,7 +286,8 @@ class Seq2SeqDecoder(nn.Module):
     """Per agent: a GRU encodes the graph features, a GRU decodes displacements one at a time.
 
     Each step's output is added to its input (the previous displacement), so the decoder
-    learns a change of velocity; its first input is the last observed displacement.
+    learns a change of velocity; its first input is the last observed displacement, or with
+    ``start_at_cv`` the mean history velocity (in the agent's frame with ``agent_frame``).
     """
 
     def __init__(self, config: GripConfig) -> None:

@@ -88,14 +88,34 @@ def load_checkpoint_file(
 
 
 def config_from_dict(config_class: type, values: dict[str, Any]) -> Any:
-    """Build a config dataclass from a dict; an unknown key is an error naming valid keys."""
-    names = {f.name for f in dataclasses.fields(config_class)}
-    unknown = sorted(set(values) - names)
+    """Build a config dataclass from a dict, each value checked against its field's type.
+
+    An int serves a float field, and a flag also takes "true" or "false" in any case. An
+    unknown key, or a value of another type, is an error naming the field.
+    """
+    fields = {f.name: f for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(values) - set(fields))
     if unknown:
         raise ValueError(
-            f"{config_class.__name__}: unknown field(s) {unknown}; valid: {sorted(names)}"
+            f"{config_class.__name__}: unknown field(s) {unknown}; valid: {sorted(fields)}"
         )
-    return config_class(**values)
+    typed = {key: _typed(config_class, fields[key], value) for key, value in values.items()}
+    return config_class(**typed)
+
+
+_FIELD_TYPES = {"bool": (bool,), "int": (int,), "float": (int, float), "str": (str,)}
+
+
+def _typed(config_class: type, field: dataclasses.Field, value: Any) -> Any:
+    kind = field.type if isinstance(field.type, str) else field.type.__name__
+    if kind not in _FIELD_TYPES:
+        return value
+    if kind == "bool" and isinstance(value, str) and value.lower() in ("true", "false"):
+        return value.lower() == "true"
+    # bool is an int to Python, never to a config.
+    if isinstance(value, _FIELD_TYPES[kind]) and (kind == "bool" or not isinstance(value, bool)):
+        return float(value) if kind == "float" else value
+    raise ValueError(f"{config_class.__name__}.{field.name}: expected {kind}, got {value!r}")
 
 
 class LearnedPredictor(Predictor):
@@ -121,8 +141,8 @@ class LearnedPredictor(Predictor):
         self.model = model if model is not None else self.model_class(self.config)
         self.model.eval()
         rotations = self.default_test_rotations if test_rotations is None else test_rotations
-        if rotations < 1:
-            raise ValueError(f"test_rotations must be at least 1, got {rotations}")
+        if not isinstance(rotations, int) or isinstance(rotations, bool) or rotations < 1:
+            raise ValueError(f"test_rotations must be an integer >= 1, got {rotations!r}")
         self.test_rotations = rotations
         self.train_files = train_files
         """Names of the sequence files the weights were trained on; None where unknown."""
@@ -229,13 +249,24 @@ class LearnedPredictor(Predictor):
         found = checkpoint.get("predictor")
         if found != cls.name:
             raise ValueError(f"{source}: checkpoint of predictor {found!r}, expected {cls.name!r}")
-        config = config_from_dict(cls.config_class, checkpoint.get("config", {}))
-        model = cls.model_class(config)
+        if "optimizer" in checkpoint:
+            raise ValueError(
+                f"{source}: a training state, the raw weights a run resumes from; load the "
+                "model it publishes beside it (the --out file, without .state.pt)"
+            )
+        if not isinstance(checkpoint["model"], dict):
+            raise ValueError(f"{source}: 'model' is not a state dict of weights")
         try:
+            config = config_from_dict(cls.config_class, checkpoint.get("config", {}))
+            model = cls.model_class(config)
             model.load_state_dict(checkpoint["model"])
+            return cls(
+                config, model, checkpoint.get("test_rotations"), checkpoint.get("train_files")
+            )
         except RuntimeError as error:
             raise ValueError(f"{source}: weights do not fit {cls.name}'s model: {error}") from error
-        return cls(config, model, checkpoint.get("test_rotations"), checkpoint.get("train_files"))
+        except (ValueError, TypeError) as error:
+            raise ValueError(f"{source}: {error}") from error
 
     @classmethod
     def load(cls, checkpoint: str | os.PathLike[str] | None = None) -> Any:

@@ -24,6 +24,10 @@ Departures from the public implementation, each for a reason:
 * a tracker that loses an agent and finds it again gives it a new object id; with
   ``join_tracks`` the model first joins such broken tracks (``tracks.join_tracks``), so
   that the found agent has its past, and a velocity;
+* the inputs are the paper's (positions, centred on the scene, with velocities beside
+  them), not the public code's velocities alone; attention has 4 heads of 8 dims, not 8 of
+  4 (an inefficient kernel size on CPU), and the temporal convolution a kernel of 3 frames,
+  not 7 over a 6-frame history, without batch norm (``heads``, ``tcn_kernel``);
 * the encoder runs once; decoding is causal in training and inference alike. Inference
   decodes one position at a time from per-layer caches; training feeds the decoder its own
   detached rollout (teacher forcing learns to copy the previous true step and drifts at
@@ -108,6 +112,27 @@ class S2TNetConfig:
     """"detached": train on the model's own detached rollout; "unrolled": backprop through it."""
 
     def __post_init__(self) -> None:
+        for name in (
+            "d_model",
+            "heads",
+            "spatio_temporal_layers",
+            "temporal_encoder_layers",
+            "decoder_layers",
+            "ffn_dim",
+            "tcn_kernel",
+            "sc_kernel",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"S2TNetConfig.{name}: expected at least 1, got {getattr(self, name)}"
+                )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(
+                f"S2TNetConfig.dropout: expected a share in [0, 1), got {self.dropout}"
+            )
+        for name in ("neighbour_radius", "position_scale", "velocity_scale"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"S2TNetConfig.{name}: expected >= 0, got {getattr(self, name)}")
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} is not a multiple of heads {self.heads}")
         if self.join_tracks < 0:
@@ -308,6 +333,7 @@ class TemporalConvolution(nn.Module):
     def __init__(self, config: S2TNetConfig) -> None:
         super().__init__()
         k = config.tcn_kernel
+        # forward computes this "same"-padded convolution as one matmul over frame windows.
         self.conv = nn.Conv1d(config.d_model, config.d_model, k, padding=k // 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
