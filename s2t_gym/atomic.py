@@ -22,6 +22,9 @@ def replace_atomically(path: str | os.PathLike[str], write: Callable[[Path], Non
     os.close(handle)
     try:
         write(Path(temporary))
+        # On disk before the rename, so that a power cut leaves the old file or the new one.
+        with open(temporary, "rb+") as written:
+            os.fsync(written.fileno())
         # mkstemp makes the file private (0600); give it the mode a plain open() would.
         os.chmod(temporary, 0o666 & ~_umask())
         os.replace(temporary, path)

@@ -90,10 +90,10 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--split",
-        choices=("train", "validation"),
+        choices=("all", "train", "validation"),
         default=None,
-        help="without --files: all 53 training files (train, the default) or the 8 held-out "
-        "validation files",
+        help="without --files: all 53 training files (all, the default), the 8 held-out "
+        "validation files, or the 45 others (train)",
     )
 
 

@@ -83,8 +83,13 @@ class DisplacementMetrics:
         scored = future_mask & considered[:, :, None] & (future_category != 5)
         error = np.linalg.norm(prediction - future, axis=-1)
         error = np.where(predicted[:, :, None], error, MISSING_PREDICTION_ERROR)
-        if not np.isfinite(error[scored]).all():
-            raise ValueError("prediction: non-finite values at scored positions")
+        unscorable = scored & ~np.isfinite(error)
+        if unscorable.any():
+            index = tuple(int(i) for i in np.argwhere(unscorable)[0])
+            raise ValueError(
+                f"prediction: the {prediction.shape} prediction holds {prediction[index]} at "
+                f"the scored (scene, agent, frame) {index}, not a finite x, y"
+            )
 
         batch = DisplacementMetrics()
         for name, types in CATEGORY_TYPES.items():

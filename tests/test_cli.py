@@ -70,6 +70,7 @@ def test_fail_above_sets_the_exit_code(
     assert main(evaluate_args(data_dir, "--json", str(out))) == 0
     wsade = json.loads(out.read_text())["WSADE"]
     assert main(evaluate_args(data_dir, "--fail-above", str(wsade + 0.01))) == 0
+    assert main(evaluate_args(data_dir, "--fail-above", repr(wsade))) == 0  # at it: not above
     capsys.readouterr()
     assert main(evaluate_args(data_dir, "--fail-above", str(wsade - 0.01))) == 1
     assert "is above --fail-above" in capsys.readouterr().err

@@ -267,6 +267,10 @@ BAD_LINES = {
     "infinite value": ("10 8 1 inf 2.5 0.0 4.0 2.0 1.5 0.2", "field x: inf is not finite"),
     "unknown type": ("10 8 6 1.5 2.5 0.0 4.0 2.0 1.5 0.25", "field object_type: unknown type 6"),
     "non-integer id": ("10 8.5 1 1.5 2.5 0.0 4.0 2.0 1.5 0.25", "field object_id: 8.5 is not an"),
+    "huge id": (
+        "10 100000000000000000 1 1.5 2.5 0 4 2 1.5 0.2",
+        "field object_id: 100000000000000000 is beyond 2**53",
+    ),
     "negative length": ("10 8 1 1.5 2.5 0.0 -4.0 2.0 1.5 0.25", "field length: -4.0 is negative"),
     "negative width": ("10 8 1 1.5 2.5 0.0 4.0 -2.0 1.5 0.25", "field width: -2.0 is negative"),
     "heading in degrees": (

@@ -152,7 +152,7 @@ def test_positions_beyond_the_limit_are_an_error(data_dir):
         (
             {"split": "tset"},
             ValueError,
-            r"split: expected one of train, validation, test, got "
+            r"split: expected one of all, train, validation, test, got "
             r"'tset' \(did you mean 'test'\?\)",
         ),
         ({"stride": 0}, ValueError, r"stride: expected an int >= 1, got 0"),
@@ -200,11 +200,16 @@ def test_reset_options_are_checked(env):
     assert info["sequence"].endswith(SPARSE)
 
 
-def test_validation_split_plays_the_held_out_files(data_dir):
-    env = PredictionEnv(data_dir=data_dir, split="validation")
-    assert env.source.episodes() == VALIDATION_FILES
-    train = PredictionEnv(data_dir=data_dir)
-    assert len(train.source.episodes()) == 53
+def test_the_splits_hold_out_the_validation_files(data_dir):
+    validation = PredictionEnv(data_dir=data_dir, split="validation").source.episodes()
+    assert validation == VALIDATION_FILES
+    every = PredictionEnv(data_dir=data_dir).source.episodes()
+    assert (
+        len(every) == 53
+        and every == PredictionEnv(data_dir=data_dir, split="all").source.episodes()
+    )
+    train = PredictionEnv(data_dir=data_dir, split="train").source.episodes()
+    assert len(train) == 45 and sorted(train + validation) == sorted(every)
 
 
 def test_test_split_walks_the_test_blocks_without_ground_truth(data_dir):

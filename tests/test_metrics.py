@@ -233,8 +233,9 @@ def test_non_finite_prediction_is_an_error_only_where_scored() -> None:
     add_agent(arrays, 0, kind=1, errors=[1.0] * 6)
     arrays["prediction"][0, 1] = np.nan  # an unscored slot: fine
     DisplacementMetrics().update(**arrays)
-    arrays["prediction"][0, 0, 3] = np.inf
-    with pytest.raises(ValueError, match="non-finite"):
+    arrays["prediction"][0, 0, 3, 1] = np.inf
+    message = r"holds \[ *\S+ +inf\] at the scored \(scene, agent, frame\) \(0, 0, 3\)"
+    with pytest.raises(ValueError, match=message):
         DisplacementMetrics().update(**arrays)
 
 

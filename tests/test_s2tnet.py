@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import datetime
 import math
@@ -379,7 +380,8 @@ def test_compiled_predictions_equal_eager_ones(scenes):
     """Compiled inference changes the speed, not the predictions nor the checkpoint.
 
     A backend that runs the captured graphs as they are takes seconds, not inductor's
-    minutes; inductor's kernels are compared with eager in ``benchmarks/s2tnet_speed.py``.
+    minutes; inductor's kernels are compared with eager by the slow test below and in
+    ``benchmarks/s2tnet_speed.py``.
     """
     graphs = []
 
@@ -399,6 +401,16 @@ def test_compiled_predictions_equal_eager_ones(scenes):
     np.testing.assert_allclose(compiled.predict(observation), eager.predict(observation), atol=1e-4)
     assert graphs, "the compiled predictor did not run through torch.compile"
     assert compiled.checkpoint()["model"].keys() == eager.model.state_dict().keys()
+
+
+@pytest.mark.slow
+def test_inductor_kernels_predict_what_eager_does(scenes):
+    """Inductor's own C++ kernels for the held-out weights (about 2 minutes of compiling on
+    2 cores: ``make test-all`` runs it)."""
+    eager = make_predictor("s2tnet", "heldout")
+    compiled = S2TNetPredictor(eager.config, copy.deepcopy(eager.model), 2).compile()
+    observation = scenes.observation()
+    np.testing.assert_allclose(compiled.predict(observation), eager.predict(observation), atol=1e-4)
 
 
 def test_written_out_attention_equals_the_fused_kernel():

@@ -10,6 +10,7 @@ apart. Every malformed line is an error naming the file, the line and the field.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 from collections.abc import Iterable
@@ -72,6 +73,15 @@ class Sequence:
     @property
     def num_rows(self) -> int:
         return int(self.frame_id.shape[0])
+
+    def take(self, rows: np.ndarray) -> Sequence:
+        """The sequence of the rows ``rows`` only (indices into every column)."""
+        columns = {
+            f.name: getattr(self, f.name)[rows]
+            for f in dataclasses.fields(self)
+            if f.name != "name"
+        }
+        return Sequence(name=self.name, **columns)
 
     @staticmethod
     def from_columns(
@@ -178,6 +188,14 @@ def _sequence_from_table(name: str, table: np.ndarray, numbers: np.ndarray) -> S
                 name,
                 int(numbers[bad[0]]),
                 f"field {COLUMNS[column]}: {values[bad[0]]} is not an integer",
+            )
+        # Beyond 2**53 a float64 no longer holds every integer: two ids could read as one.
+        huge = np.flatnonzero(np.abs(values) > 2**53)
+        if huge.size:
+            raise _parse_error(
+                name,
+                int(numbers[huge[0]]),
+                f"field {COLUMNS[column]}: {values[huge[0]]:.0f} is beyond 2**53",
             )
     object_type = table[:, 2].astype(np.int64)
     unknown = np.flatnonzero(~np.isin(object_type, CATEGORIES))
@@ -405,7 +423,18 @@ def make_test_windows(sequence: Sequence) -> SceneBatch:
         blocks.append(run.reshape(-1, HISTORY_STEPS))
     history = np.concatenate(blocks)
     future = history[:, -1:] + np.arange(1, FUTURE_STEPS + 1)[None, :]
-    return _gather(sequence, np.concatenate([history, future], axis=1), int(frames[0]))
+    windows = np.concatenate([history, future], axis=1)  # (W, WINDOW_STEPS)
+    # Each block from its own rows: one grid would span every frame and object of the file
+    # (10 000 frames by 6 000 objects for the official one).
+    order = np.argsort(sequence.frame_id, kind="stable")
+    starts = np.searchsorted(sequence.frame_id[order], windows[:, 0], side="left")
+    stops = np.searchsorted(sequence.frame_id[order], windows[:, -1], side="right")
+    return SceneBatch.concatenate(
+        [
+            _gather(sequence.take(order[start:stop]), block[None], int(block[0]))
+            for block, start, stop in zip(windows, starts, stops, strict=True)
+        ]
+    )
 
 
 def played_backwards(sequence: Sequence) -> Sequence:

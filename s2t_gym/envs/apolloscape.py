@@ -22,7 +22,7 @@ from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.envs.config import PredictionConfig, check_int
 from s2t_gym.envs.source import EpisodeTooShort
 
-SPLITS = ("train", "validation", "test")
+SPLITS = ("all", "train", "validation", "test")
 
 
 @dataclass(frozen=True)
@@ -35,8 +35,9 @@ class ApolloScapeConfig(PredictionConfig):
     """Sequence files to draw episodes from (names, stems or paths); None: the split's files."""
     stride: int = 1
     """Frames between the starts of consecutive windows of an episode."""
-    split: str = "train"
-    """'train' (all 53 files), 'validation' (the held-out VALIDATION_FILES) or 'test'."""
+    split: str = "all"
+    """'all' 53 training files, 'train' the 45 outside 'validation' (the held-out
+    ``VALIDATION_FILES``), or 'test' (the official test file, no ground truth)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -64,7 +65,7 @@ class ApolloScapeConfig(PredictionConfig):
             if self.split == "test":
                 raise ValueError(
                     f"{owner}.files: the test split is the one official test file; "
-                    f"drop files={list(files)} or choose split='train'"
+                    f"drop files={list(files)} or choose split='all'"
                 )
             object.__setattr__(self, "files", files)
 
@@ -93,6 +94,8 @@ class ApolloScapeSource:
             if names is None and config.split == "validation":
                 names = VALIDATION_FILES
             paths = select_files(folder, names)
+            if config.files is None and config.split == "train":
+                paths = [p for p in paths if p.name not in VALIDATION_FILES]
         self.paths: tuple[Path, ...] = tuple(paths)
         self._by_name = {p.name: p for p in self.paths} | {p.stem: p for p in self.paths}
         self._by_name |= {str(p): p for p in self.paths}

@@ -113,8 +113,9 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
       truncated), ``position_limit=1000.0`` (m, the ``L`` above).
     * ApolloScape: ``data_dir=None`` (default ``$S2T_APOLLOSCAPE_DIR``), ``files=None``
       (names, stems or paths; default the split's), ``stride=1`` (frames between window
-      starts), ``split="train"`` (all 53 files) | ``"validation"`` (the 8 held-out files) |
-      ``"test"`` (the official test file, no ground truth).
+      starts), ``split="all"`` (the 53 training files) | ``"train"`` (the 45 outside
+      ``"validation"``) | ``"validation"`` (the 8 held-out files) | ``"test"`` (the official
+      test file, no ground truth).
     * ``render_mode``: ``None`` or ``"rgb_array"`` (history, prediction and ground truth of
       the window last scored, or of the current one right after reset).
 
