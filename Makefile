@@ -44,7 +44,8 @@ format: $(VENV)/.installed
 	$(BIN)/ruff check --fix $(SOURCES)
 
 bench: $(VENV)/.installed
-	$(BIN)/python benchmarks/accuracy.py --predictors $(BENCH_PREDICTORS)
+	$(BIN)/python benchmarks/accuracy.py --predictors $(BENCH_PREDICTORS) \
+		--checkpoint $(foreach p,$(filter s2tnet grip,$(BENCH_PREDICTORS)),$(p)=heldout)
 	$(BIN)/python benchmarks/data_speed.py
 
 install: $(VENV)/.installed

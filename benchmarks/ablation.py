@@ -30,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
-from s2t_gym.cli import write_json_atomic  # noqa: E402
+from s2t_gym.cli import positive_int, write_json_atomic  # noqa: E402
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files  # noqa: E402
 from s2t_gym.data.scenes import SceneBatch  # noqa: E402
 from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
@@ -123,21 +123,23 @@ def train_row(task: tuple[int, int, int, Path]) -> dict[str, object]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", default=os.environ.get("S2T_APOLLOSCAPE_DIR"))
-    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--steps", type=positive_int, default=1000)
     parser.add_argument("--rows", type=int, nargs="+", default=sorted(ROWS), choices=sorted(ROWS))
-    parser.add_argument("--seeds", type=int, default=2, help="seeds of the full model (row 8)")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count(), help="rows trained at once")
+    parser.add_argument(
+        "--seeds", type=positive_int, default=2, help="seeds of the full model (row 8)"
+    )
+    parser.add_argument(
+        "--jobs", type=positive_int, default=os.cpu_count(), help="rows trained at once"
+    )
     parser.add_argument("--out-dir", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
-    if args.steps < 1 or args.seeds < 1 or args.jobs < 1:
-        parser.error("--steps, --seeds and --jobs must be at least 1")
     held_out = load_windows(select_files(args.data_dir, VALIDATION_FILES))
     cv = DisplacementMetrics()
     cv.update_scenes(ConstantVelocity().predict(held_out.observation()), held_out)
     tasks = [
         (row, seed, args.steps, args.out_dir)
-        for row in args.rows
+        for row in sorted(set(args.rows))
         for seed in range(args.seeds if row == FULL_MODEL else 1)
     ]
     results: dict[str, object] = {

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from machine import machine
 
-from s2t_gym.cli import format_counts, format_table, write_json_atomic
+from s2t_gym.cli import format_counts, format_table, positive_int, write_json_atomic
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.evaluation import evaluate
 from s2t_gym.metrics import DisplacementMetrics
@@ -109,7 +109,7 @@ def main() -> int:
     parser.add_argument("--predictors", nargs="+", default=["cv"], metavar="NAME")
     parser.add_argument("--checkpoint", nargs="*", default=[], metavar="NAME=PATH")
     parser.add_argument("--data-dir", default=None, help="default: $S2T_APOLLOSCAPE_DIR")
-    parser.add_argument("--stride", type=int, default=1)
+    parser.add_argument("--stride", type=positive_int, default=1)
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
     checkpoints = _checkpoints(args.checkpoint)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from machine import machine
 
-from s2t_gym.cli import write_json_atomic
+from s2t_gym.cli import positive_int, write_json_atomic
 from s2t_gym.data import load_windows, read_sequence, train_files
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "data_speed.json"
@@ -31,8 +31,8 @@ def _seconds(work) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", default=None, help="default: $S2T_APOLLOSCAPE_DIR")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--stride", type=int, default=1)
+    parser.add_argument("--repeats", type=positive_int, default=5)
+    parser.add_argument("--stride", type=positive_int, default=1)
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
 

@@ -118,6 +118,7 @@ def main() -> None:
             ]
             if cells:
                 print(f"  seen {group:>3}: " + "; ".join(cells))
+    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, {"machine": machine(), "results": results})
 
 

@@ -4,8 +4,10 @@
         [--episodes 40] [--seed 900] [--predictors cv s2tnet:highway ...] [--json OUT]
 
 Records ``--episodes`` episodes of every scenario (seeds ``--seed``, +1, ...; the shipped
-highway weights were trained on seeds 0-149 and validated on 500-509, never 900 or above)
-and scores every predictor on all their windows with the official metric. The traffic has
+``highway`` weights were trained on highway-fast-v0's seeds 0-79, ``highway-mix`` on seeds
+0-149 of highway-fast, merge, roundabout and intersection, never 900 or above) and scores
+every predictor on all their windows with the official metric. The JSON is written after
+each scenario. The traffic has
 only vehicles, so ADEv and FDEv are the columns. A predictor is ``NAME`` or
 ``NAME:CHECKPOINT`` (a file, or shipped weights: ``highway``, ``highway-mix``,
 ``apolloscape``). Episodes shorter than one window (12 frames, an early crash) are skipped;
@@ -22,8 +24,8 @@ from pathlib import Path
 
 from machine import machine
 
-from s2t_gym.cli import write_json_atomic
-from s2t_gym.data.highway import record_episodes, write_sequence
+from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
+from s2t_gym.data.highway import check_scenario, record_episodes, write_sequence
 from s2t_gym.envs import PredictionEnv
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import make_predictor
@@ -43,12 +45,17 @@ PREDICTORS = [
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", nargs="+", default=SCENARIOS)
-    parser.add_argument("--episodes", type=int, default=40)
-    parser.add_argument("--seed", type=int, default=900)
+    parser.add_argument("--episodes", type=positive_int, default=40)
+    parser.add_argument("--seed", type=nonnegative_int, default=900)
     parser.add_argument("--predictors", nargs="+", default=PREDICTORS)
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = parser.parse_args()
-    predictors = {spec: make_predictor(*spec.split(":", 1)) for spec in args.predictors}
+    try:
+        for scenario in args.scenarios:
+            check_scenario(scenario)
+        predictors = {spec: make_predictor(*spec.split(":", 1)) for spec in args.predictors}
+    except (ValueError, OSError) as error:
+        parser.error(str(error))
     start = time.perf_counter()
     scores: dict[str, dict[str, dict[str, float]]] = {}
     windows: dict[str, int] = {}
@@ -67,6 +74,18 @@ def main() -> None:
                 windows[scenario] = result["windows"]
             env.close()
         print(f"{scenario}: {windows[scenario]} windows", flush=True)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(
+            args.json,
+            {
+                "machine": machine(),
+                "date": datetime.date.today().isoformat(),
+                "episodes": args.episodes,
+                "seed": args.seed,
+                "windows": windows,
+                "scores": scores,
+            },
+        )
     print(f"\n| predictor | {' | '.join(f'{s} ADEv / FDEv' for s in args.scenarios)} |")
     print(f"| --- |{' --- |' * len(args.scenarios)}")
     for spec in predictors:
@@ -75,18 +94,6 @@ def main() -> None:
     print(f"| windows | {' | '.join(str(windows[s]) for s in scores)} |")
     minutes = (time.perf_counter() - start) / 60
     print(f"\n{args.episodes} episodes from seed {args.seed}; {machine()}; {minutes:.1f} min")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(
-        args.json,
-        {
-            "machine": machine(),
-            "date": datetime.date.today().isoformat(),
-            "episodes": args.episodes,
-            "seed": args.seed,
-            "windows": windows,
-            "scores": scores,
-        },
-    )
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ from typing import Any
 import gymnasium as gym
 from machine import machine
 
-from s2t_gym.cli import write_json_atomic
+from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
 from s2t_gym.data.highway import make_highway_env
 from s2t_gym.predictors import make_predictor
 from s2t_gym.wrappers import OBSERVATION_KEY, PredictiveFeatureWrapper
@@ -138,9 +138,9 @@ def summarise(runs: list[dict]) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--features", nargs="+", default=["none", "cv", "s2tnet"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=None)
-    parser.add_argument("--timesteps", type=int, default=None)
-    parser.add_argument("--eval-episodes", type=int, default=None)
+    parser.add_argument("--seeds", nargs="+", type=nonnegative_int, default=None)
+    parser.add_argument("--timesteps", type=positive_int, default=None)
+    parser.add_argument("--eval-episodes", type=positive_int, default=None)
     parser.add_argument("--short", action="store_true", help="2 seeds, 1024 steps, 3 episodes")
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     parser.add_argument(
@@ -152,9 +152,9 @@ def main() -> None:
     )
     args = parser.parse_args()
     ppo = {**PPO_SETTINGS, **parse_settings(args.ppo, parser)}
-    seeds = args.seeds or ([0, 1] if args.short else [0, 1, 2])
-    timesteps = args.timesteps or (1024 if args.short else 20_000)
-    episodes = args.eval_episodes or (3 if args.short else 10)
+    seeds = args.seeds if args.seeds is not None else ([0, 1] if args.short else [0, 1, 2])
+    timesteps = args.timesteps if args.timesteps is not None else (1024 if args.short else 20_000)
+    episodes = args.eval_episodes if args.eval_episodes is not None else (3 if args.short else 10)
 
     import torch
 

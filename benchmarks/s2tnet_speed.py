@@ -109,18 +109,18 @@ def train_step(
     data: list[dict[str, torch.Tensor]],
     config: TrainConfig,
 ) -> float:
-    """Mean seconds of a recipe step on a copy of the model, over batches 3 to 12."""
+    """Mean seconds of a recipe step on a copy of the model, over batches 3 to 12 (the
+    first two warm up; fewer batches than 3 are all timed)."""
     model = copy.deepcopy(predictor.model)
     optimizer = make_optimizer(model, config)
     weights = category_weights(windows.windows)
     generator = torch.Generator().manual_seed(0)
     times = []
-    for i, b in enumerate(data[:12]):
+    for b in data[:12]:
         start = time.perf_counter()
         optimizer_step(model, optimizer, augmented(b, generator, config), config, weights, 1e-4)
-        if i >= 2:
-            times.append(time.perf_counter() - start)
-    return statistics.mean(times)
+        times.append(time.perf_counter() - start)
+    return statistics.mean(times[2:] or times)
 
 
 def recipe_config(checkpoint: str | None) -> TrainConfig:
@@ -141,7 +141,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
     parser.add_argument(
         "--rotations",
-        type=int,
+        type=positive_int,
         nargs="+",
         default=None,
         metavar="K",
@@ -155,8 +155,10 @@ def main() -> None:
     windows = WindowSet(scenes)
     try:
         base = S2TNetPredictor.load(args.checkpoint)
-    except FileNotFoundError:
-        base = S2TNetPredictor()
+    except FileNotFoundError as error:
+        if args.checkpoint is not None:
+            raise SystemExit(f"s2tnet_speed.py: {error}") from error
+        base = S2TNetPredictor()  # no shipped weights: the speed of an untrained model
     counts = sorted(set(args.rotations or (1, base.test_rotations)))
     data64 = batches(windows, 64)
     rate = matmul_rate()
@@ -167,6 +169,8 @@ def main() -> None:
         "threads": args.threads,
         "load_average": os.getloadavg()[0],
         "windows": windows.size,
+        "checkpoint": args.checkpoint,
+        "trained": base.train_files is not None,
         "parameters": sum(p.numel() for p in base.model.parameters()),
         "matmul_gflops": rate,
     }

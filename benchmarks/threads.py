@@ -176,6 +176,7 @@ def main() -> None:
             flush=True,
         )
     results["load_average_end"] = os.getloadavg()[0]
+    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, results)
     print(f"wrote {args.json}")
 

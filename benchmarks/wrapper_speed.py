@@ -118,7 +118,10 @@ def main() -> None:
             print(f"{name}: compiled, warm-up episode {time.perf_counter() - start:.0f} s")
             label += " (compiled)"
         rows[label] = lockstep(predictor, args.scenario, args.episodes, args.threads)
-    print(f"{args.scenario}, {args.episodes} episodes in lockstep, medians; {machine()}")
+    print(
+        f"{args.scenario}, {args.episodes} episodes in lockstep, means (vs twin: medians); "
+        f"{machine()}"
+    )
     print(
         f"{'predictor':<20} {'steps':>6} {'bare ms':>8} {'wrapped ms':>11} {'wrapper ms':>11} "
         f"{'overhead':>9} {'vs twin':>8}"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from s2t_gym.cli import positive_int
+from s2t_gym.cli import nonnegative_int, positive_int
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
@@ -30,7 +30,10 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes to record (10)")
     parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the first episode, then +1, +2, ... (0)"
+        "--seed",
+        type=nonnegative_int,
+        default=0,
+        help="seed of the first episode, then +1, +2, ... (0)",
     )
     parser.add_argument("--out", required=True, help="folder for the sequence files")
     parser.add_argument(

@@ -60,7 +60,11 @@ def render_scene(
                 f"render_scene: prediction: expected shape {(n, FUTURE_STEPS, 2)}, "
                 f"got {prediction.shape}"
             )
+        if not np.isfinite(prediction[scene.considered[0]]).all():
+            raise ValueError("render_scene: prediction: non-finite x, y for an agent to predict")
     width, height = size
+    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+        raise ValueError(f"render_scene: size: expected (width, height) > 0 pixels, got {size}")
     figure = Figure(figsize=(width / 100, height / 100), dpi=100)
     canvas = FigureCanvasAgg(figure)
     axes = figure.add_subplot()

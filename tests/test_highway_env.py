@@ -146,6 +146,9 @@ def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:
     (tmp_path / "file").write_text("")
     assert main(["record", "--out", str(tmp_path / "file"), "--episodes", "1"]) == 2
     assert "not a folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        main(["record", "--seed", "-1", "--out", str(tmp_path / "never")])
+    assert error.value.code == 2 and "--seed: expected an integer >= 0" in capsys.readouterr().err
     assert json.dumps(os.listdir(tmp_path)) == '["file"]'
 
 

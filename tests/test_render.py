@@ -54,6 +54,13 @@ def test_render_scene_rejects_bad_input(data_dir):
     n = windows.num_agents
     with pytest.raises(ValueError, match=rf"prediction: expected shape \({n}, 6, 2\)"):
         render_scene(windows[0], np.zeros((n, 5, 2)))
+    for size in ((0, 100), (-10, 100), (640.5, 480)):
+        with pytest.raises(ValueError, match=r"size: expected \(width, height\) > 0 pixels"):
+            render_scene(windows[0], size=size)
+    unknown = np.zeros((n, 6, 2))
+    unknown[np.flatnonzero(windows[0].considered[0])[0], 2] = np.nan
+    with pytest.raises(ValueError, match="non-finite x, y for an agent to predict"):
+        render_scene(windows[0], unknown)
 
 
 def test_render_without_a_mode_warns_and_returns_none(data_dir):
