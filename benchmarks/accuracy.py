@@ -8,10 +8,11 @@ held-out training runs leave out). A predictor joins the table once it is regist
 weights load (shipped weights by default, or ``--checkpoint``); one that cannot be built is
 listed with the reason instead of a row, and the command then exits with code 1.
 
-Shipped weights are usually trained on all 53 files, held-out ones included. Checkpoints
-name the files they were trained on: a learned predictor whose weights saw a held-out file,
-or whose checkpoint does not say (older ones), gets a warning and its row is marked, since
-only weights of a held-out run (``--checkpoint NAME=PATH``) give a fair row here.
+The default shipped weights are trained on all 53 files, held-out ones included; each
+learned predictor also ships ``heldout`` weights that never saw them (``--checkpoint
+s2tnet=heldout``). Checkpoints name the files they were trained on: a learned predictor whose
+weights saw a held-out file, or whose checkpoint does not say (older ones), gets a warning
+and its row is marked, since only held-out weights give a fair row here.
 
 A second table splits each row by how many of the 6 history frames an agent was seen in
 (1, 2-5, all 6): each group's ADE per category and its share of WSADE / WSFDE (the shares

@@ -4,8 +4,8 @@
         [--episodes 40] [--seed 900] [--predictors cv s2tnet:highway ...] [--json OUT]
 
 Records ``--episodes`` episodes of every scenario (seeds ``--seed``, +1, ...; the shipped
-``highway`` weights were trained on highway-fast-v0's seeds 0-79, ``highway-mix`` on seeds
-0-149 of highway-fast, merge, roundabout and intersection, never 900 or above) and scores
+``highway`` weights were trained on highway-fast-v0's seeds 0-79, ``highway-mix`` on those
+and on seeds 0-149 of merge, roundabout and intersection, never 900 or above) and scores
 every predictor on all their windows with the official metric. The JSON is written after
 each scenario. The traffic has
 only vehicles, so ADEv and FDEv are the columns. A predictor is ``NAME`` or

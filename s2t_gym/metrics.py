@@ -83,6 +83,13 @@ class DisplacementMetrics:
         scored = future_mask & considered[:, :, None] & (future_category != 5)
         error = np.linalg.norm(prediction - future, axis=-1)
         error = np.where(predicted[:, :, None], error, MISSING_PREDICTION_ERROR)
+        unknown = scored & ~np.isfinite(future).all(-1)
+        if unknown.any():
+            index = tuple(int(i) for i in np.argwhere(unknown)[0])
+            raise ValueError(
+                f"future: the {future.shape} ground truth holds {future[index]} at the scored "
+                f"(scene, agent, frame) {index}, not a finite x, y"
+            )
         unscorable = scored & ~np.isfinite(error)
         if unscorable.any():
             index = tuple(int(i) for i in np.argwhere(unscorable)[0])

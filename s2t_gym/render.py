@@ -7,6 +7,8 @@ matplotlib's Agg canvas (no display, no pyplot state), so rendering works in any
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -63,7 +65,8 @@ def render_scene(
         if not np.isfinite(prediction[scene.considered[0]]).all():
             raise ValueError("render_scene: prediction: non-finite x, y for an agent to predict")
     width, height = size
-    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+    whole = all(isinstance(x, numbers.Integral) and not isinstance(x, bool) for x in size)
+    if not (whole and width > 0 and height > 0):
         raise ValueError(f"render_scene: size: expected (width, height) > 0 pixels, got {size}")
     figure = Figure(figsize=(width / 100, height / 100), dpi=100)
     canvas = FigureCanvasAgg(figure)

@@ -214,27 +214,34 @@ def test_empty_batch_from_a_short_file(tmp_path: Path) -> None:
         make_windows(read_sequence(path), stride=0)
 
 
-def test_windows_across_a_long_gap_have_finite_offsets(tmp_path: Path) -> None:
+def test_windows_with_nothing_in_their_history_are_skipped_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     # Frames 0-5 and 20-31 only: the windows starting at 6..14 see no agent in their history.
     path = tmp_path / "gap.txt"
     frames = [*range(6), *range(20, 32)]
     path.write_text("\n".join(f"{f} 1 1 {f}.0 3.0 0 4 2 1.5 0" for f in frames) + "\n")
-    batch = make_windows(read_sequence(path))
-    empty = ~batch.agent_mask.any(axis=1)
-    assert empty.any() and (~empty).any()
-    assert np.isfinite(batch.offset).all()
-    np.testing.assert_array_equal(batch.offset[empty], 0.0)
-    assert not batch.considered[empty].any()
+    with caplog.at_level("WARNING", logger="s2t_gym.data.apolloscape"):
+        batch = make_windows(read_sequence(path))
+    assert batch.frame_id[:, 0].tolist() == [*range(6), *range(15, 21)]
+    assert batch.agent_mask.any(axis=1).all() and np.isfinite(batch.offset).all()
+    assert "9 of its 21 windows skipped" in caplog.text
+    assert "none between frames 5 and 20" in caplog.text
 
 
-def test_a_frame_id_far_beyond_the_rest_is_an_error(tmp_path: Path) -> None:
-    """A mistyped frame id must not cut thousands of empty windows (nor fill the memory)."""
+def test_a_mistyped_frame_id_costs_neither_memory_nor_empty_windows(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     path = tmp_path / "typo.txt"
-    frames = [*range(20), 5000]
+    frames = [*range(20), 10**9]
     path.write_text("\n".join(f"{f} 1 1 {f % 100}.0 3.0 0 4 2 1.5 0" for f in frames) + "\n")
-    message = "no row between frames 19 and 5000, a gap of 4980 frames; check the field frame_id"
-    with pytest.raises(DataFormatError, match=f"{path}: {message} of the rows at frame 5000"):
-        make_windows(read_sequence(path))
+    with caplog.at_level("WARNING", logger="s2t_gym.data.apolloscape"):
+        batch = make_windows(read_sequence(path))
+    # Windows start at frames 0..19 only (those from 9 on run out of rows in their future);
+    # the stray row, the file's last frame, has no future to be a window's history.
+    assert batch.frame_id[:, 0].tolist() == list(range(20))
+    assert "999999970 of its 999999990 windows skipped" in caplog.text
+    assert f"none between frames 19 and {10**9}" in caplog.text
 
 
 def test_columns_of_the_wrong_shape_are_named() -> None:
@@ -269,7 +276,7 @@ BAD_LINES = {
     "non-integer id": ("10 8.5 1 1.5 2.5 0.0 4.0 2.0 1.5 0.25", "field object_id: 8.5 is not an"),
     "huge id": (
         "10 100000000000000000 1 1.5 2.5 0 4 2 1.5 0.2",
-        "field object_id: 100000000000000000 is beyond 2**53",
+        "field object_id: 100000000000000000 is 2**53 or beyond",
     ),
     "negative length": ("10 8 1 1.5 2.5 0.0 -4.0 2.0 1.5 0.25", "field length: -4.0 is negative"),
     "negative width": ("10 8 1 1.5 2.5 0.0 4.0 -2.0 1.5 0.25", "field width: -2.0 is negative"),

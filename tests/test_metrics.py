@@ -237,6 +237,10 @@ def test_non_finite_prediction_is_an_error_only_where_scored() -> None:
     message = r"holds \[ *\S+ +inf\] at the scored \(scene, agent, frame\) \(0, 0, 3\)"
     with pytest.raises(ValueError, match=message):
         DisplacementMetrics().update(**arrays)
+    arrays["prediction"][0, 0, 3, 1] = 0.0
+    arrays["future"][0, 0, 4, 0] = np.nan
+    with pytest.raises(ValueError, match=r"future: .* ground truth holds \[nan"):
+        DisplacementMetrics().update(**arrays)
 
 
 def test_update_scenes_reads_a_scene_batch(data_dir):

@@ -54,6 +54,7 @@ def test_render_scene_rejects_bad_input(data_dir):
     n = windows.num_agents
     with pytest.raises(ValueError, match=rf"prediction: expected shape \({n}, 6, 2\)"):
         render_scene(windows[0], np.zeros((n, 5, 2)))
+    assert render_scene(windows[0], size=(np.int64(64), 48)).shape == (48, 64, 3)
     for size in ((0, 100), (-10, 100), (640.5, 480)):
         with pytest.raises(ValueError, match=r"size: expected \(width, height\) > 0 pixels"):
             render_scene(windows[0], size=size)

@@ -365,12 +365,21 @@ def test_model_settings_are_read_as_their_fields_types():
 
     config = parse_model_settings(S2TNetPredictor, ["temporal_encoder=false", "dropout=0"])
     assert config.temporal_encoder is False and config.dropout == 0.0
+    numpy_values = {
+        "d_model": np.int64(16),
+        "dropout": np.float32(0.25),
+        "agent_frame": np.bool_(0),
+    }
+    read = learned.config_from_dict(S2TNetConfig, numpy_values)
+    assert (read.d_model, read.dropout, read.agent_frame) == (16, 0.25, False)
+    assert type(read.d_model) is int and type(read.agent_frame) is bool
     assert parse_model_settings(S2TNetPredictor, ["agent_frame=True"]).agent_frame is True
     for setting, message in (
         ("agent_frame=no", "S2TNetConfig.agent_frame: expected bool, got 'no'"),
         ("d_model=abc", "S2TNetConfig.d_model: expected int, got 'abc'"),
         ("heads=0", "S2TNetConfig.heads: expected at least 1, got 0"),
         ("spatio_temporal_layers=-1", "spatio_temporal_layers: expected at least 1, got -1"),
+        ("position_scale=0", "S2TNetConfig.position_scale: expected > 0, got 0.0"),
     ):
         with pytest.raises(ValueError, match=message):
             parse_model_settings(S2TNetPredictor, [setting])

@@ -408,6 +408,10 @@ def test_resume_refuses_other_training_files(tmp_path, windows, held_out):
     config = TrainConfig(steps=4, **FAST)
     with pytest.raises(ValueError, match=r"train_files: \['result_9048_3_frame.txt'\] -> \['res"):
         train("s2tnet", held_out, None, out, config, SMALL, resume=True, progress=False)
+    state = torch.load(f"{out}.state.pt", weights_only=True)
+    torch.save({**state, "processes": 2}, f"{out}.state.pt")  # as if two processes ran it
+    with pytest.raises(ValueError, match="processes: 2 -> 1"):
+        train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
 
 
 def test_files_both_trained_on_and_validated_on_are_refused(tmp_path, windows):
@@ -458,6 +462,7 @@ def test_resume_from_a_state_older_than_a_config_field(tmp_path, windows):
     train("s2tnet", windows, None, out, TrainConfig(steps=2, **FAST), SMALL, progress=False)
     state = torch.load(f"{out}.state.pt", weights_only=True)
     del state["config"]["decoder_training"], state["train_config"]["agent_dropout"]
+    del state["train_files"], state["processes"]
     torch.save(state, f"{out}.state.pt")
     config = TrainConfig(steps=4, **FAST)
     resumed = train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -44,6 +45,8 @@ _INTEGER_COLUMNS = (0, 1, 2)
 DATA_DIR_VARIABLE = "S2T_APOLLOSCAPE_DIR"
 TRAIN_SUBDIR = "prediction_train"
 TEST_FILE = Path("prediction_test") / "prediction_test.txt"
+
+logger = logging.getLogger(__name__)
 
 
 class DataFormatError(ValueError):
@@ -190,12 +193,12 @@ def _sequence_from_table(name: str, table: np.ndarray, numbers: np.ndarray) -> S
                 f"field {COLUMNS[column]}: {values[bad[0]]} is not an integer",
             )
         # Beyond 2**53 a float64 no longer holds every integer: two ids could read as one.
-        huge = np.flatnonzero(np.abs(values) > 2**53)
+        huge = np.flatnonzero(np.abs(values) >= 2**53)
         if huge.size:
             raise _parse_error(
                 name,
                 int(numbers[huge[0]]),
-                f"field {COLUMNS[column]}: {values[huge[0]]:.0f} is beyond 2**53",
+                f"field {COLUMNS[column]}: {values[huge[0]]:.0f} is 2**53 or beyond",
             )
     object_type = table[:, 2].astype(np.int64)
     unknown = np.flatnonzero(~np.isin(object_type, CATEGORIES))
@@ -316,13 +319,14 @@ def test_file(data_dir: str | os.PathLike[str] | None = None) -> Path:
     return path
 
 
-def _gather(sequence: Sequence, window_frames: np.ndarray, frame_base: int) -> SceneBatch:
+def _gather(sequence: Sequence, window_frames: np.ndarray) -> SceneBatch:
     """Cut windows out of a sequence; ``window_frames`` is (W, WINDOW_STEPS) frame ids."""
     objects, object_index = np.unique(sequence.object_id, return_inverse=True)
-    num_frames = int(max(sequence.frame_id.max(), window_frames.max()) - frame_base + 1)
-    grid = np.full((num_frames, objects.size), -1, np.int64)
-    grid[sequence.frame_id - frame_base, object_index] = np.arange(sequence.num_rows)
-    rows = grid[window_frames - frame_base]  # (W, WINDOW_STEPS, M)
+    # One grid row per frame id in use, not per frame of the range: gaps cost nothing.
+    frame_ids = np.unique(np.concatenate([sequence.frame_id, window_frames.ravel()]))
+    grid = np.full((frame_ids.size, objects.size), -1, np.int64)
+    grid[np.searchsorted(frame_ids, sequence.frame_id), object_index] = np.arange(sequence.num_rows)
+    rows = grid[np.searchsorted(frame_ids, window_frames)]  # (W, WINDOW_STEPS, M)
     in_history = (rows[:, :HISTORY_STEPS] >= 0).any(axis=1)  # (W, M)
     width = max(int(in_history.sum(axis=1).max()), 1)
     # Stable sort puts each window's agents first, in order of object id.
@@ -383,27 +387,33 @@ def make_windows(sequence: Sequence, stride: int = 1) -> SceneBatch:
     """Every window of 6 history + 6 future consecutive frames, starting every ``stride`` frames.
 
     Windows are cut over the file's frame-id range, so every window has all twelve frames;
-    a file shorter than twelve frames gives an empty batch. A gap in the frame ids longer
-    than the file's count of frames is a ``DataFormatError``.
+    a file shorter than twelve frames gives an empty batch. A window whose six history frames
+    hold no row has nothing to predict and is skipped, with a warning naming the gap.
     """
     if stride < 1:
         raise ValueError(f"stride must be a positive integer, got {stride}")
     frames = np.unique(sequence.frame_id)
-    # A gap of more frames than the file has is a mistyped frame_id rather than a pause in
-    # the recording: windowing it would cut windows of nothing all across it.
-    gaps = np.flatnonzero(np.diff(frames) - 1 > max(frames.size, WINDOW_STEPS))
-    if gaps.size:
-        before, after = frames[gaps[0]], frames[gaps[0] + 1]
-        raise DataFormatError(
-            f"{sequence.name}: no row between frames {before} and {after}, a gap of "
-            f"{after - before - 1} frames; check the field frame_id of the rows at frame {after}"
-        )
     first, last = int(frames[0]), int(frames[-1])
-    starts = np.arange(first, last - WINDOW_STEPS + 2, stride)
-    frames = starts[:, None] + np.arange(WINDOW_STEPS)[None, :]
-    if frames.size == 0:
+    # The starts whose history holds a row, found from the rows, so that a long gap (a
+    # pause, or a mistyped frame id) is never walked frame by frame.
+    starts = np.unique(frames[:, None] - np.arange(HISTORY_STEPS)[None, :])
+    starts = starts[(starts >= first) & (starts <= last - WINDOW_STEPS + 1)]
+    starts = starts[(starts - first) % stride == 0]
+    every = len(range(first, last - WINDOW_STEPS + 2, stride))
+    if starts.size < every:
+        gap = np.argmax(np.diff(frames))
+        logger.warning(
+            "%s: %d of its %d windows skipped, their history frames hold no row (e.g. none "
+            "between frames %d and %d)",
+            sequence.name,
+            every - starts.size,
+            every,
+            frames[gap],
+            frames[gap + 1],
+        )
+    if starts.size == 0:
         return SceneBatch.empty()
-    return _gather(sequence, frames, first)
+    return _gather(sequence, starts[:, None] + np.arange(WINDOW_STEPS)[None, :])
 
 
 def make_test_windows(sequence: Sequence) -> SceneBatch:
@@ -431,7 +441,7 @@ def make_test_windows(sequence: Sequence) -> SceneBatch:
     stops = np.searchsorted(sequence.frame_id[order], windows[:, -1], side="right")
     return SceneBatch.concatenate(
         [
-            _gather(sequence.take(order[start:stop]), block[None], int(block[0]))
+            _gather(sequence.take(order[start:stop]), block[None])
             for block, start, stop in zip(windows, starts, stops, strict=True)
         ]
     )

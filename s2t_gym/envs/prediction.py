@@ -121,7 +121,8 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version. Since 2026-12-19 ApolloScape's ``split="train"`` holds the 45 files
+      outside ``"validation"`` (before: all 53, now ``split="all"``, the default).
 
     ## Example
 

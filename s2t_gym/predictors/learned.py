@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 import pickle
 import warnings
@@ -103,18 +104,25 @@ def config_from_dict(config_class: type, values: dict[str, Any]) -> Any:
     return config_class(**typed)
 
 
-_FIELD_TYPES = {"bool": (bool,), "int": (int,), "float": (int, float), "str": (str,)}
+_FIELD_TYPES = {
+    "bool": (bool, np.bool_),
+    "int": (numbers.Integral,),
+    "float": (numbers.Real,),
+    "str": (str,),
+}
+_CONVERT = {"bool": bool, "int": int, "float": float, "str": str}
 
 
 def _typed(config_class: type, field: dataclasses.Field, value: Any) -> Any:
-    kind = field.type if isinstance(field.type, str) else field.type.__name__
+    kind = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
     if kind not in _FIELD_TYPES:
-        return value
+        return value  # a type this check does not know: the config's own checks apply
     if kind == "bool" and isinstance(value, str) and value.lower() in ("true", "false"):
         return value.lower() == "true"
     # bool is an int to Python, never to a config.
-    if isinstance(value, _FIELD_TYPES[kind]) and (kind == "bool" or not isinstance(value, bool)):
-        return float(value) if kind == "float" else value
+    flag = isinstance(value, (bool, np.bool_))
+    if isinstance(value, _FIELD_TYPES[kind]) and (kind == "bool" or not flag):
+        return _CONVERT[kind](value)
     raise ValueError(f"{config_class.__name__}.{field.name}: expected {kind}, got {value!r}")
 
 

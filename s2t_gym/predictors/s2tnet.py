@@ -130,9 +130,13 @@ class S2TNetConfig:
             raise ValueError(
                 f"S2TNetConfig.dropout: expected a share in [0, 1), got {self.dropout}"
             )
-        for name in ("neighbour_radius", "position_scale", "velocity_scale"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"S2TNetConfig.{name}: expected >= 0, got {getattr(self, name)}")
+        if not self.neighbour_radius >= 0:
+            raise ValueError(
+                f"S2TNetConfig.neighbour_radius: expected >= 0, got {self.neighbour_radius}"
+            )
+        for name in ("position_scale", "velocity_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"S2TNetConfig.{name}: expected > 0, got {getattr(self, name)}")
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} is not a multiple of heads {self.heads}")
         if self.join_tracks < 0:
