@@ -124,12 +124,11 @@ def main() -> int:
             continue
         if isinstance(predictor, LearnedPredictor):
             seen = seen_files[name] = held_out_files_seen(predictor)
-            if seen != 0:
-                which = "an unknown number of" if seen is None else str(seen)
+            if seen is None:  # where the files are known, evaluate() warns of those seen
                 print(
-                    f"warning: {name}'s weights were trained on {which} of the "
-                    f"{len(VALIDATION_FILES)} held-out files; pass --checkpoint "
-                    f"{name}=<held-out weights> for a fair row",
+                    f"warning: {name}'s checkpoint does not say which files it was trained "
+                    f"on; pass --checkpoint {name}=heldout (or other held-out weights) for a "
+                    "fair row",
                     file=sys.stderr,
                 )
         start = time.perf_counter()
