@@ -8,6 +8,7 @@ adds the predicted next 3 s of the K nearest vehicles, in the ego frame, to the 
 from __future__ import annotations
 
 import math
+import warnings
 from collections import deque
 from typing import Any
 
@@ -92,8 +93,9 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
       ``Predictor``; ``checkpoint``: its weights when given by name (default: the shipped
       weights trained on highway-env traffic, where they exist).
     * ``num_vehicles=5``, ``max_distance=100.0``, ``normalize=True``,
-      ``score_online=True``, ``observation_bound=1.0`` (highway-env's Kinematics
-      observation is normalised and clipped to [-1, 1]).
+      ``score_online=True``, ``observation_bound=1.0`` (highway-env's default Kinematics
+      observation is normalised and clipped to [-1, 1]; values out of the bounds are clipped,
+      with a warning the first time).
 
     ``render()`` with ``render_mode="rgb_array"`` draws the predicted futures of the K
     vehicles onto highway-env's frame.
@@ -161,7 +163,8 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
                 f"env.observation_space: expected a Box (e.g. highway-env's Kinematics), got "
                 f"{inner}"
             )
-        bound = float(observation_bound)
+        bound = self._observation_bound = float(observation_bound)
+        self._warned_clipping = False
         self._inner_low = np.where(np.isfinite(inner.low), inner.low, -bound).astype(np.float32)
         self._inner_high = np.where(np.isfinite(inner.high), inner.high, bound).astype(np.float32)
         # 2-D for every observation type: (1, n) for a flat vector, (rows, rest) beyond 2-D.
@@ -245,7 +248,8 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         k = nearest.size
         future = np.zeros((self.num_vehicles, 2 * FUTURE_STEPS), np.float32)
         limit = self.observation_space[FUTURE_KEY].high[0, 0]
-        future[:k] = np.clip(ego_future[nearest].reshape(k, -1) / self.unit, -limit, limit)
+        flat = ego_future[nearest].reshape(k, 2 * FUTURE_STEPS)  # k may be 0: none in range
+        future[:k] = np.clip(flat / self.unit, -limit, limit)
         row_mask = np.zeros((self.num_vehicles, 1), np.float32)
         row_mask[:k] = 1.0
         self._row_ids = np.full(self.num_vehicles, -1, np.int64)
@@ -255,12 +259,21 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
             [state[nearest, None, :2], local[nearest].astype(np.float64) + offset], axis=1
         )
         inner = np.asarray(observation, np.float32).reshape(self._inner_shape)
+        low, high = (
+            self.observation_space[OBSERVATION_KEY].low,
+            self.observation_space[OBSERVATION_KEY].high,
+        )
+        if not self._warned_clipping and ((inner < low) | (inner > high)).any():
+            self._warned_clipping = True
+            warnings.warn(
+                f"the env's observation holds values out of its bounds (up to "
+                f"{np.abs(inner).max():.3g}; infinite bounds read as +-observation_bound, "
+                f"{self._observation_bound}): they are clipped; keep highway-env's normalised "
+                "observation or raise observation_bound",
+                stacklevel=3,
+            )
         features = {
-            OBSERVATION_KEY: np.clip(
-                inner,
-                self.observation_space[OBSERVATION_KEY].low,
-                self.observation_space[OBSERVATION_KEY].high,
-            ),
+            OBSERVATION_KEY: np.clip(inner, low, high),
             FUTURE_KEY: future,
             MASK_KEY: row_mask,
         }
@@ -349,7 +362,8 @@ def _check_highway_env(env: gym.Env) -> None:
         )
     policy = base.config.get("policy_frequency")
     simulation = base.config.get("simulation_frequency")
-    if policy != POLICY_FREQUENCY or not isinstance(simulation, int) or simulation % policy:
+    whole = isinstance(simulation, (int, np.integer)) and not isinstance(simulation, bool)
+    if policy != POLICY_FREQUENCY or not whole or simulation % policy:
         raise ValueError(
             f"env: one step must be one 0.5 s frame: expected policy_frequency "
             f"{POLICY_FREQUENCY} and a simulation_frequency multiple of it, got "

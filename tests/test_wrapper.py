@@ -136,6 +136,45 @@ def test_normalised_features_are_the_metres_over_max_distance_clipped_to_two() -
     np.testing.assert_allclose(features[True], np.clip(features[False] / 40.0, -2, 2), rtol=1e-6)
 
 
+def test_no_vehicle_in_range_gives_an_empty_mask() -> None:
+    env = wrapped(max_distance=1.0)
+    observation, _ = env.reset(seed=0)
+    for _ in range(3):
+        assert not observation["predicted_mask"].any()
+        assert not observation["predicted_future"].any()
+        assert env.observation_space.contains(observation)
+        observation, *_ = env.step(IDLE)
+
+
+def test_copies_drive_their_own_traffic_and_forecast_like_the_original() -> None:
+    import copy
+    import pickle
+
+    env = wrapped()
+    env.reset(seed=3)
+    for _ in range(3):
+        env.step(IDLE)
+    ego = env.unwrapped.vehicle.position.copy()
+    copies = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    steps = [duplicate.step(IDLE)[0] for duplicate in copies]
+    np.testing.assert_array_equal(env.unwrapped.vehicle.position, ego)  # not moved by them
+    expected = env.step(IDLE)[0]
+    for observation in steps:
+        for key, value in expected.items():
+            np.testing.assert_array_equal(observation[key], value)
+
+
+def test_observations_out_of_bounds_are_clipped_with_a_warning() -> None:
+    raw = {"observation": {"type": "Kinematics", "normalize": False}}
+    env = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0", config=raw))
+    with pytest.warns(UserWarning, match="out of its bounds .* they are clipped"):
+        observation, _ = env.reset(seed=0)
+    assert np.abs(observation["observation"]).max() == 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per wrapper
+        env.step(IDLE)
+
+
 def test_online_scores_are_the_metric_of_the_window_three_seconds_back() -> None:
     sequence = record_episode("highway-fast-v0", seed=4, ego_policy="idle", max_frames=12)
     window = make_windows(sequence)[0]  # history frames 0..5, future 6..11

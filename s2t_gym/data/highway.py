@@ -45,7 +45,8 @@ from s2t_gym.data.apolloscape import Sequence
 from s2t_gym.data.scenes import BIG_VEHICLE, FRAME_SECONDS, SMALL_VEHICLE
 
 SCENARIOS = ("highway-fast-v0", "highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
-"""Scenarios that are tested; any other highway-env id is accepted too."""
+"""Scenarios that are tested. Other highway-env ids are accepted where their env takes the
+``config`` keyword and observes a Box (not parking's dict, nor lane-keeping)."""
 POLICY_FREQUENCY = 2
 DEFAULT_SIMULATION_FREQUENCY = 10
 BIG_VEHICLE_LENGTH = 6.0
@@ -140,6 +141,21 @@ def make_highway_env(
     )
 
 
+class _CountedStep:
+    """``road.step`` that adds each ``dt`` to a clock first.
+
+    An object, not a closure over the road: a deep copy of the env (highway-env makes them,
+    and so do planners) then steps its own road, and the env still pickles.
+    """
+
+    def __init__(self, clock: SimulatorClock, road: Any) -> None:
+        self.clock, self.road = clock, road
+
+    def __call__(self, dt: float, *args: Any, **kwargs: Any) -> Any:
+        self.clock.elapsed += dt
+        return type(self.road).step(self.road, dt, *args, **kwargs)
+
+
 class SimulatorClock:
     """Measures simulated time by summing the ``dt`` of every ``road.step`` call."""
 
@@ -152,13 +168,7 @@ class SimulatorClock:
         """Start counting on ``road`` (a new road after every env reset)."""
         if road is self._road:
             return
-        original = road.step
-
-        def counted_step(dt: float, *args: Any, **kwargs: Any) -> Any:
-            self.elapsed += dt
-            return original(dt, *args, **kwargs)
-
-        road.step = counted_step
+        road.step = _CountedStep(self, road)
         self._road = road
         self.elapsed = 0.0
 
@@ -192,6 +202,14 @@ class VehicleTracker:
     def reset(self) -> None:
         self._live = {}
         self._next_id = 1
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"tracked": list(self._live.values()), "next_id": self._next_id}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # A copy (deepcopy, pickle) holds copies of the vehicles, at addresses of their own.
+        self._live = {id(vehicle): (vehicle, i) for vehicle, i in state["tracked"]}
+        self._next_id = state["next_id"]
 
     def ids(self, vehicles: list[Any]) -> np.ndarray:
         """(M,) int64 ids of ``vehicles``, new ids for vehicles not seen on the last call."""
