@@ -157,7 +157,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self.unit = self.max_distance if normalize else 1.0
         self.score_online = bool(score_online)
 
-        inner = env.observation_space
+        inner = self._inner_space = env.observation_space
         if not isinstance(inner, spaces.Box):
             raise TypeError(
                 f"env.observation_space: expected a Box (e.g. highway-env's Kinematics), got "
@@ -198,6 +198,15 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         restore_simulator_defaults()
         observation, info = self.env.reset(seed=seed, options=options)
+        if options and "config" in options:
+            # A new config may change the frame rate or the observation the spaces were built on.
+            _check_highway_env(self.env)
+            if self.env.observation_space != self._inner_space:
+                raise ValueError(
+                    f"reset(options={{'config': ...}}) changed the env's observation space to "
+                    f"{self.env.observation_space}, from {self._inner_space} that this wrapper's "
+                    "spaces were built on; wrap an env made with that config instead"
+                )
         self._clock = SimulatorClock()
         self._clock.attach(self.env.unwrapped.road)
         self._tracker.reset()

@@ -164,6 +164,19 @@ def test_copies_drive_their_own_traffic_and_forecast_like_the_original() -> None
             np.testing.assert_array_equal(observation[key], value)
 
 
+def test_a_config_given_at_reset_is_checked_there() -> None:
+    env = wrapped()
+    eight = {"observation": {"type": "Kinematics", "vehicles_count": 8}}
+    with pytest.raises(ValueError, match="changed the env's observation space"):
+        env.reset(seed=0, options={"config": eight})
+    with pytest.raises(ValueError, match="one step must be one 0.5 s frame"):
+        env.reset(seed=0, options={"config": {"policy_frequency": 1}})
+    # highway-env keeps a config given at reset: set back what the two calls above changed.
+    same = {"observation": {"type": "Kinematics", "vehicles_count": 5}, "policy_frequency": 2}
+    observation, _ = env.reset(seed=0, options={"config": same})
+    assert env.observation_space.contains(observation)
+
+
 def test_observations_out_of_bounds_are_clipped_with_a_warning() -> None:
     raw = {"observation": {"type": "Kinematics", "normalize": False}}
     env = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0", config=raw))
