@@ -100,6 +100,11 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     ``render()`` with ``render_mode="rgb_array"`` draws the predicted futures of the K
     vehicles onto highway-env's frame.
 
+    Some highway-env scenarios (intersection-v0) change its vehicles' class-level settings
+    for every env of the process; each reset here restores highway-env's defaults first. So
+    envs of different scenarios in one process change each other's traffic: give each its
+    own process (``gymnasium.vector.AsyncVectorEnv``, SB3's ``SubprocVecEnv``).
+
     ## Example
 
     >>> from s2t_gym.data.highway import make_highway_env
