@@ -151,6 +151,8 @@ def output_file(text: str) -> str:
     folder = Path(text).parent
     if not folder.is_dir():
         raise argparse.ArgumentTypeError(f"the folder {folder} of {text} does not exist")
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; name the file to write in it")
     return text
 
 

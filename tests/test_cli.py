@@ -143,6 +143,7 @@ BAD_ARGUMENTS = {
         "--json: the folder /nonexistent of /nonexistent/scores.json does not exist",
     ),
     "negative seed": (["--seed", "-1"], "--seed: expected an integer >= 0, got -1"),
+    "json a folder": (["--json", "/tmp"], "--json: /tmp is a folder; name the file to write in it"),
 }
 
 

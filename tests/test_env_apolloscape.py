@@ -139,7 +139,8 @@ def test_a_window_with_more_agents_than_slots_is_an_error(data_dir):
 
 def test_positions_beyond_the_limit_are_an_error(data_dir):
     env = PredictionEnv(data_dir=data_dir, files=[CROWDED], position_limit=20.0)
-    with pytest.raises(ValueError, match=r"outside the observation bounds.*raise position_limit"):
+    message = r"feature [xy] = \S+ is outside the observation bounds.*raise position_limit"
+    with pytest.raises(ValueError, match=message):
         env.reset(seed=0)
 
 

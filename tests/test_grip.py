@@ -89,6 +89,20 @@ def test_rejects_bad_shapes(scenes: SceneBatch) -> None:
         Grip(GripConfig(max_agents=4))(history, mask, category)
 
 
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ({"temporal_kernel": -1}, "temporal_kernel: expected an odd size >= 1, got -1"),
+        ({"max_agents": 0}, "max_agents must be positive, got 0"),
+        ({"max_hop": -1}, "max_hop and neighbour_distance: expected >= 0, got -1"),
+        ({"dropout": 1.0}, r"dropout: expected a share in \[0, 1\), got 1.0"),
+    ],
+)
+def test_configs_that_cannot_build_a_model_are_refused(setting: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        GripConfig(**setting)
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("training", [True, False])
 def test_padded_slots_never_reach_real_agents(

@@ -228,6 +228,23 @@ def test_loss_ignores_unscored_points(windows, loss, target):
     assert reference > 0.5
 
 
+def test_displacement_loss_is_the_mean_over_the_steps_it_scores():
+    """A future point missing at frame 2 leaves 4 known steps (frames 0, 1, 4, 5)."""
+    future = torch.arange(12, dtype=torch.float32).reshape(1, 1, 6, 2)
+    batch = {
+        "history": torch.zeros(1, 1, 6, 6),
+        "history_mask": torch.ones(1, 1, 6, dtype=torch.bool),
+        "future": future,
+        "future_mask": torch.tensor([[[True, True, False, True, True, True]]]),
+        "future_category": torch.ones(1, 1, 6, dtype=torch.long),
+    }
+    # Every predicted step is 1 m longer in x than the true one.
+    ahead = torch.zeros(1, 1, 6, 2)
+    ahead[..., 0] = torch.arange(1, 7, dtype=torch.float32)
+    config = TrainConfig(loss="l1", target="displacements")
+    assert float(trajectory_loss(future + ahead, batch, config, None)) == 1.0
+
+
 def test_training_batch_is_augmented_only_as_the_recipe_says(windows):
     batch = WindowSet(windows[np.arange(8)]).batch(np.arange(8))
     plain = augmented(batch, torch.Generator(), TrainConfig(rotate=False))

@@ -273,6 +273,8 @@ def test_misuse_is_a_clear_error() -> None:
         PredictiveFeatureWrapper(gym.make("CartPole-v1"))
     with pytest.raises(ValueError, match="got 1 and 5; make it with"):
         PredictiveFeatureWrapper(gym.make("highway-fast-v0"))
+    numpy_rates = {"policy_frequency": 2, "simulation_frequency": np.int64(10)}
+    PredictiveFeatureWrapper(gym.make("highway-fast-v0", config=numpy_rates))  # accepted
     with pytest.raises(ValueError, match="num_vehicles: expected a positive finite integer"):
         wrapped(num_vehicles=0)
     with pytest.raises(ValueError, match="max_distance: expected a positive finite number"):

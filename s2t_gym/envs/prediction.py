@@ -279,8 +279,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise ValueError(
                 f"{windows.source[b]}: window {b}, agent {windows.agent_id[b, agent]}, history "
                 f"frame {t}: feature {FEATURES[feature]} = {value} is outside the observation "
-                f"bounds "
-                f"[{space.low[agent, t, feature]}, {space.high[agent, t, feature]}]"
+                f"bounds [{space.low[agent, t, feature]}, {space.high[agent, t, feature]}]"
                 + (" (raise position_limit)" if feature < 2 else "")
             )
         return windows

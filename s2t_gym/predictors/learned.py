@@ -104,25 +104,22 @@ def config_from_dict(config_class: type, values: dict[str, Any]) -> Any:
     return config_class(**typed)
 
 
-_FIELD_TYPES = {
-    "bool": (bool, np.bool_),
-    "int": (numbers.Integral,),
-    "float": (numbers.Real,),
-    "str": (str,),
-}
-_CONVERT = {"bool": bool, "int": int, "float": float, "str": str}
+_FIELD_TYPES = {"int": (numbers.Integral, int), "float": (numbers.Real, float), "str": (str, str)}
+"""Per field type: the values it takes (numpy scalars too) and their conversion."""
 
 
 def _typed(config_class: type, field: dataclasses.Field, value: Any) -> Any:
     kind = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
-    if kind not in _FIELD_TYPES:
-        return value  # a type this check does not know: the config's own checks apply
-    if kind == "bool" and isinstance(value, str) and value.lower() in ("true", "false"):
-        return value.lower() == "true"
-    # bool is an int to Python, never to a config.
     flag = isinstance(value, (bool, np.bool_))
-    if isinstance(value, _FIELD_TYPES[kind]) and (kind == "bool" or not flag):
-        return _CONVERT[kind](value)
+    if kind == "bool":
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        if flag:
+            return bool(value)
+    elif kind not in _FIELD_TYPES:
+        return value  # a type this check does not know: the config's own checks apply
+    elif isinstance(value, _FIELD_TYPES[kind][0]) and not flag:  # a flag is no number here
+        return _FIELD_TYPES[kind][1](value)
     raise ValueError(f"{config_class.__name__}.{field.name}: expected {kind}, got {value!r}")
 
 
