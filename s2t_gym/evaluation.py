@@ -185,9 +185,11 @@ def _episode_plan(
     episodes = list(episodes)
     if not episodes:
         raise ValueError("evaluate: episodes is empty; pass None to play every episode")
-    repeated = sorted({name for name in episodes if episodes.count(name) > 1})
+    # A file may be named by its name or its stem (result_9048_1_frame.txt, result_9048_1_frame).
+    stems = [Path(name).stem for name in episodes]
+    repeated = sorted({name for name in episodes if stems.count(Path(name).stem) > 1})
     if repeated:
-        raise ValueError(f"evaluate: episodes {repeated} are named more than once")
+        raise ValueError(f"evaluate: episodes {repeated} name one file more than once")
     return [{"options": {"episode": name}} for name in episodes]
 
 

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from s2t_gym.cli import finite_float, nonnegative_int, positive_int
+from s2t_gym.cli import finite_float, nonnegative_int, positive_float, positive_int
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors.base import predictor_class
@@ -93,9 +93,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--minutes",
-        type=finite_float,
+        type=positive_float,
         default=None,
-        help="stop after this wall-clock time (resumable)",
+        help="stop at the first step to end past this wall-clock time (resumable)",
     )
     parser.add_argument(
         "--resume", action="store_true", help="continue from <out>.state.pt if it exists"

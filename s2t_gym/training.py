@@ -485,8 +485,8 @@ def train(
     The resumable training state goes to ``<out>.state.pt`` every ``checkpoint_every`` steps;
     ``resume=True`` continues from it (an error if its configs differ from these, except a
     new ``steps`` or ``decay_steps`` that leaves the rates of the steps taken unchanged). Stops
-    after ``config.steps`` steps or ``minutes`` of wall-clock time, whichever comes first.
-    Returns a summary: step reached, best validation scores, seconds spent by this call and
+    after ``config.steps`` steps, or at the first step to end past ``minutes`` of wall-clock
+    time. Returns a summary: step reached, best validation scores, seconds spent by this call and
     by all the calls of the run (``train_seconds``, resumed ones included), and this
     process's trained ``model`` (the nn.Module).
     """
@@ -633,9 +633,6 @@ def train(
 
     loss_value = float("nan")
     while step < config.steps:
-        if minutes is not None and _out_of_time(started, minutes, distributed):
-            logger.info("stopping after %.1f minutes at step %d", minutes, step)
-            break
         epoch, position = divmod(step, per_epoch)
         if epoch_cache[0] != epoch:
             epoch_cache = (
@@ -670,6 +667,15 @@ def train(
                 val_WSADE=f"{best.get(SELECTION_KEY, best['WSADE']):.3f}" if best else "-",
                 refresh=False,  # redraws follow the bar's mininterval, not every step
             )
+        # Checked after a step, so that every call trains at least one and never publishes
+        # weights it did not train.
+        if (
+            minutes is not None
+            and step < config.steps
+            and _out_of_time(started, minutes, distributed)
+        ):
+            logger.info("stopping after %.1f minutes at step %d", minutes, step)
+            break
     if rank == 0:
         if validation is None:
             publish(None)

@@ -203,6 +203,10 @@ def test_resolve_data_dir(data_dir: Path, monkeypatch: pytest.MonkeyPatch, tmp_p
         resolve_data_dir()
     with pytest.raises(FileNotFoundError, match="no such training sequence"):
         select_files(data_dir, ["result_0000_0_frame.txt"])
+    name = VALIDATION_FILES[0]
+    twice = [name, str(data_dir / "prediction_train" / name)]
+    with pytest.raises(ValueError, match=rf"{twice[1]}: the file '{name}' is named already"):
+        select_files(data_dir, twice)  # by name, then by path: trained on twice
 
 
 def test_empty_batch_from_a_short_file(tmp_path: Path) -> None:

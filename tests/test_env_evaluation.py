@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -125,8 +126,11 @@ def test_bad_arguments_raise(data_dir):
         evaluate("cv", data_dir=data_dir, episodes=FILES[0])
     with pytest.raises(ValueError, match="episodes is empty; pass None to play every episode"):
         evaluate("cv", data_dir=data_dir, episodes=[])
-    with pytest.raises(ValueError, match=rf"episodes \['{FILES[0]}'\] are named more than once"):
+    with pytest.raises(ValueError, match=rf"episodes \['{FILES[0]}'\] name one file more than"):
         evaluate("cv", data_dir=data_dir, episodes=[FILES[0], FILES[1], FILES[0]])
+    stem = Path(FILES[0]).stem  # the same file by its stem
+    with pytest.raises(ValueError, match=rf"\['{stem}', '{FILES[0]}'\] name one file more than"):
+        evaluate("cv", data_dir=data_dir, episodes=[FILES[0], stem])
 
 
 def test_a_run_missing_a_category_warns_that_wsade_is_nan(data_dir, caplog):

@@ -442,8 +442,8 @@ def test_a_run_stopped_by_the_clock_validates_and_publishes_its_weights(
     out = tmp_path / "m.pt"
     config = TrainConfig(steps=100, **FAST)
     summary = train("s2tnet", windows, held_out, out, config, SMALL, minutes=0, progress=False)
-    assert summary["step"] == 0 and summary["best_step"] == 0
-    assert [entry["step"] for entry in summary["history"]] == [0]
+    assert summary["step"] == 1 and summary["best_step"] == 1  # a call trains one step at least
+    assert [entry["step"] for entry in summary["history"]] == [1]
     assert make_predictor("s2tnet", str(out)).train_files == ["result_9048_3_frame.txt"]
 
 
@@ -641,6 +641,7 @@ def test_cli_train_accepts_zero_where_zero_means_something(capsys):
     [
         (["--out", "."], "argument --out: . is a folder; name the checkpoint file in it"),
         (["--device", "gpu"], "argument --device: invalid choice: 'gpu'"),
+        (["--minutes", "0"], "argument --minutes: expected a number > 0, got '0'"),
     ],
 )
 def test_cli_train_checks_where_and_on_what_before_training(given, message, capsys):

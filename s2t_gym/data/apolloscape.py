@@ -298,16 +298,23 @@ def select_files(
     if names is None:
         return files
     by_name = {f.name: f for f in files} | {f.stem: f for f in files}
-    chosen = []
+    chosen, named_by = [], {}  # the files, and the name that chose each (resolved) one
     for name in names:
         if name in by_name:
-            chosen.append(by_name[name])
+            path = by_name[name]
         elif Path(name).is_file():
-            chosen.append(Path(name))
+            path = Path(name)
         else:
             raise FileNotFoundError(
                 f"{name}: no such training sequence; names look like {files[0].name}"
             )
+        if path.resolve() in named_by:
+            raise ValueError(
+                f"{name}: the file {named_by[path.resolve()]!r} is named already; "
+                "name each file once"
+            )
+        named_by[path.resolve()] = name
+        chosen.append(path)
     return chosen
 
 
