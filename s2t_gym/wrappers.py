@@ -49,16 +49,17 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
 
     ## Observation Space
 
-    A flat ``Dict`` of finite float32 ``Box``es, each 2-D. ``K`` is ``num_vehicles``; ``D``
-    is ``max_distance`` (m); ``u`` is the unit of positions: ``D`` metres when ``normalize``
-    (the default), else 1 m.
+    A flat ``Dict`` of finite ``Box``es: float32 and 2-D but for an image observation.
+    ``K`` is ``num_vehicles``; ``D`` is ``max_distance`` (m); ``u`` is the unit of positions:
+    ``D`` metres when ``normalize`` (the default), else 1 m.
 
     | key              | shape    | content                                                  |
     |------------------|----------|----------------------------------------------------------|
     | observation      | (R, C)   | the wrapped env's observation (Kinematics: vehicles x    |
     |                  |          | features; a flat vector as (1, n), more axes folded into |
     |                  |          | C), infinite bounds replaced by +-``observation_bound``  |
-    |                  |          | and values clipped to them                               |
+    |                  |          | and values clipped to them; an image (a 3-D uint8 Box,   |
+    |                  |          | e.g. GrayscaleObservation) as it is, for a CNN to read   |
     | predicted_future | (K, 12)  | x0 y0 x1 y1 .. x5 y5: each vehicle's predicted position  |
     |                  |          | 0.5, 1.0, .. 3.0 s ahead, in the ego frame now (origin   |
     |                  |          | the ego, x along its heading, y 90 degrees from x toward |
@@ -168,21 +169,14 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
                 f"env.observation_space: expected a Box (e.g. highway-env's Kinematics), got "
                 f"{inner}"
             )
-        bound = self._observation_bound = float(observation_bound)
+        self._observation_bound = float(observation_bound)
         self._warned_clipping = False
-        self._inner_low = np.where(np.isfinite(inner.low), inner.low, -bound).astype(np.float32)
-        self._inner_high = np.where(np.isfinite(inner.high), inner.high, bound).astype(np.float32)
-        # 2-D for every observation type: (1, n) for a flat vector, (rows, rest) beyond 2-D.
-        rows = inner.shape[0] if len(inner.shape) >= 2 else 1
-        self._inner_shape = (rows, int(np.prod(inner.shape)) // rows)
+        # Images stay as they are, so that a policy can read them with a CNN.
+        self._image = inner.dtype == np.uint8 and len(inner.shape) == 3
         limit = 2.0 * self.max_distance / self.unit
         self.observation_space = spaces.Dict(
             {
-                OBSERVATION_KEY: spaces.Box(
-                    self._inner_low.reshape(self._inner_shape),
-                    self._inner_high.reshape(self._inner_shape),
-                    dtype=np.float32,
-                ),
+                OBSERVATION_KEY: inner if self._image else self._folded_space(inner),
                 FUTURE_KEY: spaces.Box(
                     -limit, limit, (self.num_vehicles, 2 * FUTURE_STEPS), np.float32
                 ),
@@ -197,6 +191,33 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._episode_metrics = DisplacementMetrics()
         self._drawn: np.ndarray | None = None
         self._row_ids = np.full(self.num_vehicles, -1, np.int64)
+
+    def _folded_space(self, inner: spaces.Box) -> spaces.Box:
+        """The 2-D float32 Box of a non-image observation, with finite bounds."""
+        bound = self._observation_bound
+        # 2-D for every observation type: (1, n) for a flat vector, (rows, rest) beyond 2-D.
+        rows = inner.shape[0] if len(inner.shape) >= 2 else 1
+        shape = (rows, int(np.prod(inner.shape)) // rows)
+        low = np.where(np.isfinite(inner.low), inner.low, -bound).reshape(shape)
+        high = np.where(np.isfinite(inner.high), inner.high, bound).reshape(shape)
+        return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+    def _observation_feature(self, observation: np.ndarray) -> np.ndarray:
+        """The wrapped env's observation as the ``observation`` key holds it."""
+        if self._image:
+            return np.asarray(observation, np.uint8)
+        space = self.observation_space[OBSERVATION_KEY]
+        inner = np.asarray(observation, np.float32).reshape(space.shape)
+        if not self._warned_clipping and ((inner < space.low) | (inner > space.high)).any():
+            self._warned_clipping = True
+            warnings.warn(
+                f"the env's observation holds values out of its bounds (up to "
+                f"{np.abs(inner).max():.3g}; infinite bounds read as +-observation_bound, "
+                f"{self._observation_bound}): they are clipped; keep highway-env's normalised "
+                "observation or raise observation_bound",
+                stacklevel=4,
+            )
+        return np.clip(inner, space.low, space.high)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -272,22 +293,8 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._drawn = np.concatenate(
             [state[nearest, None, :2], local[nearest].astype(np.float64) + offset], axis=1
         )
-        inner = np.asarray(observation, np.float32).reshape(self._inner_shape)
-        low, high = (
-            self.observation_space[OBSERVATION_KEY].low,
-            self.observation_space[OBSERVATION_KEY].high,
-        )
-        if not self._warned_clipping and ((inner < low) | (inner > high)).any():
-            self._warned_clipping = True
-            warnings.warn(
-                f"the env's observation holds values out of its bounds (up to "
-                f"{np.abs(inner).max():.3g}; infinite bounds read as +-observation_bound, "
-                f"{self._observation_bound}): they are clipped; keep highway-env's normalised "
-                "observation or raise observation_bound",
-                stacklevel=3,
-            )
         features = {
-            OBSERVATION_KEY: np.clip(inner, low, high),
+            OBSERVATION_KEY: self._observation_feature(observation),
             FUTURE_KEY: future,
             MASK_KEY: row_mask,
         }

@@ -177,6 +177,29 @@ def test_a_config_given_at_reset_is_checked_there() -> None:
     assert env.observation_space.contains(observation)
 
 
+def test_an_image_observation_stays_an_image_that_sb3_reads_with_a_cnn() -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.torch_layers import NatureCNN
+
+    grayscale = {
+        "type": "GrayscaleObservation",
+        "observation_shape": (64, 36),
+        "stack_size": 4,
+        "weights": [0.2989, 0.5870, 0.1140],
+    }
+    inner, alone = (
+        make_highway_env("highway-fast-v0", config={"observation": grayscale}) for _ in range(2)
+    )
+    env = PredictiveFeatureWrapper(inner)
+    assert env.observation_space["observation"] == inner.observation_space  # (4, 64, 36) uint8
+    observation, _ = env.reset(seed=0)
+    assert observation["observation"][-1].any()  # the newest of the 4 stacked frames
+    np.testing.assert_array_equal(observation["observation"], alone.reset(seed=0)[0])
+    assert env.observation_space.contains(env.step(IDLE)[0])
+    policy = PPO("MultiInputPolicy", env, n_steps=8, batch_size=8).policy
+    assert isinstance(policy.features_extractor.extractors["observation"], NatureCNN)
+
+
 def test_observations_out_of_bounds_are_clipped_with_a_warning() -> None:
     raw = {"observation": {"type": "Kinematics", "normalize": False}}
     env = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0", config=raw))
