@@ -66,7 +66,9 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     |                  |          | highway-env's +y), in units of ``u``, clipped to +-2 D   |
     | predicted_mask   | (K, 1)   | 1 for a real vehicle, 0 for an empty row (zeros)         |
 
-    Rows are the K nearest other vehicles within ``D`` of the ego, nearest first.
+    Rows are the K nearest other vehicles within ``D`` of the ego (straight-line distance,
+    behind it too), nearest first: not Kinematics' rows, which follow the lane and have
+    their own scales; ``info["predicted_vehicle_id"]`` names each row's vehicle.
 
     ## How it predicts
 
@@ -74,7 +76,9 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     ``s2t_gym.data.highway``) the wrapper records every vehicle on the road with a stable
     id. The scene of the last 6 frames, centred on the ego, goes to the predictor in one
     batched call over all vehicles (the ego included, as context); a vehicle seen for fewer
-    than 6 frames has a partial history mask, as in ApolloScape.
+    than 6 frames has a partial history mask, as in ApolloScape. At reset every vehicle has
+    been seen in one frame, so constant velocity forecasts it standing still; the forecasts
+    move from the first step on.
 
     ## Online scoring
 
@@ -224,15 +228,15 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         restore_simulator_defaults()
         observation, info = self.env.reset(seed=seed, options=options)
-        if options and "config" in options:
-            # A new config may change the frame rate or the observation the spaces were built on.
-            _check_highway_env(self.env)
-            if self.env.observation_space != self._inner_space:
-                raise ValueError(
-                    f"reset(options={{'config': ...}}) changed the env's observation space to "
-                    f"{self.env.observation_space}, from {self._inner_space} that this wrapper's "
-                    "spaces were built on; wrap an env made with that config instead"
-                )
+        # A config given here or by env.unwrapped.configure(...) since the last reset may have
+        # changed the frame rate or the observation that the spaces were built on.
+        _check_highway_env(self.env)
+        if self.env.observation_space != self._inner_space:
+            raise ValueError(
+                f"a new config changed the env's observation space to "
+                f"{self.env.observation_space}, from {self._inner_space} that this wrapper's "
+                "spaces were built on; wrap an env made with that config instead"
+            )
         self._clock = SimulatorClock()
         self._clock.attach(self.env.unwrapped.road)
         self._tracker.reset()

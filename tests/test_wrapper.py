@@ -164,7 +164,7 @@ def test_copies_drive_their_own_traffic_and_forecast_like_the_original() -> None
             np.testing.assert_array_equal(observation[key], value)
 
 
-def test_a_config_given_at_reset_is_checked_there() -> None:
+def test_a_new_config_is_checked_at_reset() -> None:
     env = wrapped()
     eight = {"observation": {"type": "Kinematics", "vehicles_count": 8}}
     with pytest.raises(ValueError, match="changed the env's observation space"):
@@ -175,6 +175,12 @@ def test_a_config_given_at_reset_is_checked_there() -> None:
     same = {"observation": {"type": "Kinematics", "vehicles_count": 5}, "policy_frequency": 2}
     observation, _ = env.reset(seed=0, options={"config": same})
     assert env.observation_space.contains(observation)
+    env.unwrapped.configure({"observation": {"type": "OccupancyGrid"}})  # the other way in
+    with pytest.raises(ValueError, match="changed the env's observation space"):
+        env.reset(seed=0)
+    env.unwrapped.configure({**same, "policy_frequency": 1})
+    with pytest.raises(ValueError, match="one step must be one 0.5 s frame"):
+        env.reset(seed=0)
 
 
 def test_an_image_observation_stays_an_image_that_sb3_reads_with_a_cnn() -> None:
