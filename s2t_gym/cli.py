@@ -92,8 +92,8 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
         "--split",
         choices=("all", "train", "validation"),
         default=None,
-        help="without --files: all 53 training files (all, the default), the 8 held-out "
-        "validation files, or the 45 others (train)",
+        help="all 53 training files (all, the default), the 8 held-out validation files, or "
+        "the 45 others (train); not with --files, which chooses the files itself",
     )
 
 
@@ -245,10 +245,15 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=None,
         metavar="N",
-        help="for a simulator source: the number of episodes to generate (seeds --seed, +1, ...)",
+        help="the number of episodes: for a simulator source, to generate (reset seeds "
+        "--seed, +1, ...); for files, to draw at random without repeats",
     )
     parser.add_argument(
-        "--seed", type=nonnegative_int, default=0, help="first episode seed of a simulator source"
+        "--seed",
+        type=nonnegative_int,
+        default=0,
+        help="first reset seed of a simulator's episodes (the env's seed, from which it draws "
+        "highway-env's), or the seed of the draw of --episodes files",
     )
     parser.add_argument(
         "--scenario", default=None, help="for --source highway: the highway-env scenario id"
@@ -337,7 +342,7 @@ def _gate(metrics: DisplacementMetrics, threshold: float) -> int:
     label = "WSADE" if len(present) == len(metrics.ade_count) else f"WSADE over {'/'.join(present)}"
     if score > threshold:
         print(
-            f"s2t-gym evaluate: {label} {score:.4f} is above --fail-above {threshold}",
+            f"s2t-gym evaluate: {label} {score!r} is above --fail-above {threshold}",
             file=sys.stderr,
         )
         return EXIT_GATE_FAILED

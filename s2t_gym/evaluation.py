@@ -64,9 +64,10 @@ def evaluate(
             ``reset``, so wrappers' ``step`` (e.g. a ``TimeLimit``) do not apply.
         batch_size: windows per ``predict`` call when ``batched``.
         episodes: names of the source's episodes to play, each once (default: all
-            ``episodes()``, in order); or a number of episodes, each ``reset`` with the
-            seeds ``seed``, ``seed + 1``... (a simulator's traffic, or files drawn at random).
-        seed: first reset seed of a simulator's episodes.
+            ``episodes()``, in order); or a number of episodes: a simulator's, each ``reset``
+            with the seeds ``seed``, ``seed + 1``...; a file source's, drawn at random
+            (by ``seed``) without repeats.
+        seed: first reset seed of a simulator's episodes; the draw of a file source's.
         metrics: the accumulator that scores the run (each window through its
             ``update_scenes``), e.g. a subclass that also keeps scores per group of agents;
             default: a new ``DisplacementMetrics``.
@@ -172,7 +173,15 @@ def _episode_plan(
     named = base.source.episodes()
     if isinstance(episodes, int) and not isinstance(episodes, bool):
         check_int("evaluate", "episodes", episodes, 1)
-        return [{"seed": seed + i} for i in range(episodes)]
+        if not named:
+            return [{"seed": seed + i} for i in range(episodes)]
+        if episodes > len(named):
+            raise ValueError(
+                f"evaluate: episodes={episodes}, but source {base.source.name!r} has "
+                f"{len(named)} episodes; each is played once at most"
+            )
+        # Files drawn without repeats: one scored twice would count its windows twice.
+        episodes = list(np.random.default_rng(seed).permutation(np.array(named))[:episodes])
     if episodes is None:
         if not named:
             raise ValueError(
@@ -185,11 +194,9 @@ def _episode_plan(
     episodes = list(episodes)
     if not episodes:
         raise ValueError("evaluate: episodes is empty; pass None to play every episode")
-    # A file may be named by its name or its stem (result_9048_1_frame.txt, result_9048_1_frame).
-    stems = [Path(name).stem for name in episodes]
-    repeated = sorted({name for name in episodes if stems.count(Path(name).stem) > 1})
+    repeated = sorted({name for name in episodes if episodes.count(name) > 1})
     if repeated:
-        raise ValueError(f"evaluate: episodes {repeated} name one file more than once")
+        raise ValueError(f"evaluate: episodes {repeated} are named more than once")
     return [{"options": {"episode": name}} for name in episodes]
 
 
@@ -202,13 +209,21 @@ def _playable(
         return plan, max_windows
     rng = np.random.default_rng(0)  # unused by named episodes
     playable, total, short = [], 0, []
+    loaded: dict[int, str] = {}  # id of an episode's windows -> the name that loaded them
     for kwargs in plan:
         name = kwargs["options"]["episode"]
         try:
-            total += base.source.sample_episode(rng, name).batch_size
+            windows = base.source.sample_episode(rng, name)
         except EpisodeTooShort as error:
             short.append((name, error))
             continue
+        # A file named twice (by its name and its stem, say) comes back as the same windows.
+        if id(windows) in loaded:
+            raise ValueError(
+                f"evaluate: episodes {loaded[id(windows)]!r} and {name!r} are the same one"
+            )
+        loaded[id(windows)] = name
+        total += windows.batch_size
         playable.append(kwargs)
     if not playable:
         raise EpisodeTooShort(
@@ -237,7 +252,7 @@ def _play_steps(
     done = 0
     while limit is None or done < limit:
         scene = env.unwrapped.current_scene
-        prediction = predictor.predict(observation)
+        prediction = _predict(predictor, observation, f"{_label(reset_kwargs)}, window {done}")
         metrics.update_scenes(prediction[None], scene)
         observation, _, terminated, truncated, _ = env.step(prediction)
         done += 1
@@ -260,8 +275,23 @@ def _play_batched(
     count = windows.batch_size if limit is None else min(windows.batch_size, limit)
     for start in range(0, count, batch_size):
         chunk = windows[np.arange(start, min(start + batch_size, count))]
-        prediction = predictor.predict(chunk.observation())
+        where = f"{_label(reset_kwargs)}, windows {start} to {start + chunk.batch_size - 1}"
+        prediction = _predict(predictor, chunk.observation(), where)
         for i in range(chunk.batch_size):
             # One update per window, as the env path does, so that the float sums match.
             metrics.update_scenes(prediction[i : i + 1], chunk[i])
             yield
+
+
+def _label(reset_kwargs: dict[str, Any]) -> str:
+    if "options" in reset_kwargs:
+        return f"episode {reset_kwargs['options']['episode']!r}"
+    return f"the episode of seed {reset_kwargs['seed']}"
+
+
+def _predict(predictor: Predictor, observation: Mapping[str, np.ndarray], where: str) -> np.ndarray:
+    """``predictor.predict``, its errors (a bad forecast, say) prefixed with ``where``."""
+    try:
+        return predictor.predict(observation)
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from error

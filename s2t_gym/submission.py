@@ -57,7 +57,10 @@ def write_submission(
         The number of rows written.
     """
     scenes = make_test_windows(read_sequence(test_path))
-    prediction = predictor.predict(scenes.observation())
+    try:
+        prediction = predictor.predict(scenes.observation())
+    except ValueError as error:
+        raise ValueError(f"{test_path}, its blocks as scenes in file order: {error}") from error
     rows = submission_rows(scenes, prediction)
     if (np.diff(rows[:, 0]) < 0).any():
         raise ValueError(f"{test_path}: test blocks overlap in frame ids; cannot order the rows")

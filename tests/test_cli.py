@@ -74,6 +74,9 @@ def test_fail_above_sets_the_exit_code(
     capsys.readouterr()
     assert main(evaluate_args(data_dir, "--fail-above", str(wsade - 0.01))) == 1
     assert "is above --fail-above" in capsys.readouterr().err
+    just_below = f"{wsade:.4f}" if round(wsade, 4) < wsade else f"{wsade - 5e-5:.4f}"
+    assert main(evaluate_args(data_dir, "--fail-above", just_below)) == 1
+    assert f"WSADE {wsade!r} is above --fail-above {float(just_below)}" in capsys.readouterr().err
 
 
 def test_user_predictor_by_module_and_class(
@@ -268,7 +271,8 @@ def test_fail_above_on_a_source_without_pedestrians_or_cyclists(
     capsys.readouterr()
     # Judged on the vehicles alone: WSADE renormalised over the categories present is ADEv.
     assert main([*args, "--fail-above", str(result["ADEv"] - 1e-6)]) == 1
-    assert f"WSADE over v {result['ADEv']:.4f} is above" in capsys.readouterr().err
+    printed = capsys.readouterr().err.split("WSADE over v ")[1].split(" is above")[0]
+    assert float(printed) == pytest.approx(result["ADEv"], rel=1e-12)
 
 
 def test_apolloscape_options_are_rejected_by_another_source(
@@ -344,3 +348,35 @@ def test_test_rotations_set_the_learned_predictors_averaging(
         main(evaluate_args(data_dir, "--test-rotations", "0"))
     assert error.value.code == 2
     assert "--test-rotations: expected a positive integer, got 0" in capsys.readouterr().err
+
+
+def test_forecasts_that_are_not_finite_are_one_line_and_write_nothing(
+    data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    (tmp_path / "bad_forecasts.py").write_text(
+        textwrap.dedent(
+            """
+            import numpy as np
+            from s2t_gym.predictors import ConstantVelocity
+
+            class FirstSlotNan(ConstantVelocity):
+                def predict_batch(self, history, history_mask, category):
+                    out = super().predict_batch(history, history_mask, category)
+                    out[:, 0] = np.nan
+                    return out
+            """
+        )
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "prediction_result.txt"
+    bad = ["--predictor", "bad_forecasts:FirstSlotNan"]
+    assert main(["export", *bad, "--data-dir", str(data_dir), "--out", str(out)]) == 2
+    assert not out.exists()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "prediction_test.txt, its blocks as scenes in file order" in lines[0]
+    assert "FirstSlotNan.predict_batch returned nan at index (0, 0, 0, 0)" in lines[0]
+    args = evaluate_args(data_dir)
+    args[args.index("cv")] = bad[1]
+    assert main(args) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and f"episode '{SLICE}', windows 0 to 24: FirstSlot" in lines[0]

@@ -162,7 +162,9 @@ def test_positions_beyond_the_limit_are_an_error(data_dir):
         ({"position_limit": float("inf")}, ValueError, r"position_limit: expected a finite"),
         ({"files": SPARSE}, TypeError, r"files: expected a list of file names"),
         ({"files": []}, ValueError, r"files: got an empty list"),
-        ({"split": "test", "files": [SPARSE]}, ValueError, r"the test split is the one official"),
+        ({"split": "test", "files": [SPARSE]}, ValueError, r"split='test' by its own list; give"),
+        ({"split": "train", "files": [SPARSE]}, ValueError, r"split='train' by its own list"),
+        ({"split": "test", "stride": 6}, ValueError, r"stride of 6 has no meaning there"),
         ({"files": ["result_1_frame.txt"]}, FileNotFoundError, r"no such training sequence"),
     ],
 )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from pathlib import Path
 
@@ -108,11 +109,17 @@ def test_an_env_can_be_given_and_is_left_open(data_dir):
         evaluate("cv", env, stride=2)
 
 
-def test_generated_episodes_follow_the_reset_seeds(data_dir):
+def test_a_number_of_file_episodes_draws_files_without_repeats(data_dir):
     env = s2t_gym.PredictionEnv(data_dir=data_dir, files=FILES, stride=3)
-    lengths = [env.reset(seed=seed)[1]["num_windows"] for seed in (4, 5, 6)]
-    metrics = evaluate("cv", env, episodes=3, seed=4, progress=False)
-    assert metrics.windows == sum(lengths)
+    lengths = {name: env.reset(options={"episode": name})[1]["num_windows"] for name in FILES}
+    for seed in range(4):
+        metrics = evaluate("cv", env, episodes=2, seed=seed, progress=False)
+        assert metrics.windows in {a + b for a, b in itertools.combinations(lengths.values(), 2)}
+    everything = evaluate("cv", env, episodes=len(FILES), seed=0, progress=False)
+    in_order = evaluate("cv", env, progress=False).result()  # the same files, other sum order
+    assert everything.result() == pytest.approx(in_order, rel=1e-12)
+    with pytest.raises(ValueError, match=f"has {len(FILES)} episodes; each is played once"):
+        evaluate("cv", env, episodes=len(FILES) + 1, progress=False)
 
 
 def test_bad_arguments_raise(data_dir):
@@ -126,10 +133,10 @@ def test_bad_arguments_raise(data_dir):
         evaluate("cv", data_dir=data_dir, episodes=FILES[0])
     with pytest.raises(ValueError, match="episodes is empty; pass None to play every episode"):
         evaluate("cv", data_dir=data_dir, episodes=[])
-    with pytest.raises(ValueError, match=rf"episodes \['{FILES[0]}'\] name one file more than"):
+    with pytest.raises(ValueError, match=rf"episodes \['{FILES[0]}'\] are named more than once"):
         evaluate("cv", data_dir=data_dir, episodes=[FILES[0], FILES[1], FILES[0]])
     stem = Path(FILES[0]).stem  # the same file by its stem
-    with pytest.raises(ValueError, match=rf"\['{stem}', '{FILES[0]}'\] name one file more than"):
+    with pytest.raises(ValueError, match=rf"episodes '{FILES[0]}' and '{stem}' are the same one"):
         evaluate("cv", data_dir=data_dir, episodes=[FILES[0], stem])
 
 

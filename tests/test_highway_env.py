@@ -122,7 +122,9 @@ def test_evaluate_on_highway_reports_vehicles_only(caplog) -> None:
     assert result["windows"] == 2 * 5
 
 
-def test_record_command_writes_identical_files_that_load_back(tmp_path, capsys) -> None:
+def test_record_command_writes_identical_files_that_load_back(
+    tmp_path, capsys, monkeypatch
+) -> None:
     args = ["record", "--scenario", "merge-v0", "--episodes", "2", "--seed", "3"]
     args += ["--max-frames", "14", "--quiet"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
@@ -136,6 +138,11 @@ def test_record_command_writes_identical_files_that_load_back(tmp_path, capsys) 
         assert sequence.frame_id.max() == 13
     windows = load_windows(sorted((tmp_path / "a").iterdir()))
     assert windows.batch_size == 2 * 3
+    # Files of one's own need no ApolloScape folder; two of one name are two episodes.
+    monkeypatch.delenv("S2T_APOLLOSCAPE_DIR", raising=False)
+    same_name = [str(tmp_path / folder / names[0]) for folder in ("a", "b")]
+    assert main(["evaluate", "--predictor", "cv", "--files", *same_name, "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines()[1].split()[:2] == ["cv", "6"]
 
 
 def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:

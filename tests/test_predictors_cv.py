@@ -110,6 +110,33 @@ def test_bad_observations_are_clear_errors() -> None:
         ConstantVelocity().predict({**obs, "history": broken})
 
 
+class Scripted(Predictor):
+    """Constant velocity with ``value`` written at ``index`` of its (B, N, 6, 2) output."""
+
+    def __init__(self, index: tuple, value: float, shape: tuple | None = None) -> None:
+        self.index, self.value, self.shape = index, value, shape
+
+    def predict_batch(self, history, history_mask, category):
+        out = ConstantVelocity().predict_batch(history, history_mask, category).astype(float)
+        out[self.index] = self.value
+        return out if self.shape is None else np.zeros(self.shape)
+
+
+def test_bad_forecasts_are_clear_errors_where_they_count() -> None:
+    seen = np.ones(6, bool)
+    gone = np.array([True] * 5 + [False])  # not at the last history frame: never scored
+    obs = observation([(line((0.0, 0.0), (1.0, 0.0)), seen), (line((5.0, 0.0), (1.0, 0.0)), gone)])
+    with pytest.raises(ValueError, match=r"returned shape \(1, 2, 6, 3\), expected \(1, 2, 6, 2\)"):
+        Scripted((0,), 0.0, shape=(1, 2, 6, 3)).predict(obs)
+    for value, shown in ((np.nan, "nan"), (1e300, "inf")):  # 1e300 overflows float32
+        with pytest.raises(ValueError, match=rf"returned {shown} at index \(0, 3, 1\) \(agent,"):
+            Scripted((0, 0, 3, 1), value).predict(obs)
+    expected = ConstantVelocity().predict(obs)
+    forecast = Scripted((0, 1, 2, 0), np.nan).predict(obs)
+    assert forecast[1, 2, 0] == 0.0  # read as 0, as the slot is never scored
+    np.testing.assert_array_equal(forecast[0], expected[0])
+
+
 @pytest.mark.parametrize("name", ["cv", "grip", "s2tnet"])
 def test_anything_in_unobserved_entries_leaves_the_forecasts_alone(name: str) -> None:
     seen = np.array([False, True, True, False, True, True])
@@ -153,6 +180,13 @@ def test_user_class_via_register_predictor() -> None:
     np.testing.assert_allclose(predictor.predict(obs)[0], np.tile([6.0, 1.0], (6, 1)))
     with pytest.raises(TypeError, match="Predictor subclass"):
         register_predictor("not-a-predictor", dict)
+    with pytest.raises(TypeError, match="Predictor does not define predict_batch"):
+        register_predictor("abstract", Predictor)
+    with pytest.raises(ValueError, match="'cv' is s2t_gym's ConstantVelocity; register Stat"):
+        register_predictor("cv", Stationary)
+    assert make_predictor("cv").__class__ is ConstantVelocity
+    register_predictor("test-stationary", Scripted)  # a user's own name may be taken again
+    assert predictor_class("test-stationary") is Scripted
 
 
 def test_user_class_via_module_and_class_name(

@@ -292,9 +292,18 @@ def select_files(
 ) -> list[Path]:
     """Training files by name (``result_9048_1_frame.txt`` or its stem), or all of them.
 
-    A name that is not a training file's is read as a path to a file of one's own.
+    A name that is not a training file's is read as a path to a file of one's own; files of
+    one's own alone need no ApolloScape folder.
     """
-    files = train_files(data_dir)
+    if names is not None:
+        names = list(names)
+    try:
+        files = train_files(data_dir)
+    except FileNotFoundError:
+        if names and all(Path(name).is_file() for name in names):
+            files = []
+        else:
+            raise
     if names is None:
         return files
     by_name = {f.name: f for f in files} | {f.stem: f for f in files}

@@ -13,7 +13,6 @@ from s2t_gym.data.apolloscape import (
     make_test_windows,
     make_windows,
     read_sequence,
-    resolve_data_dir,
     select_files,
     test_file,
 )
@@ -62,12 +61,17 @@ class ApolloScapeConfig(PredictionConfig):
             files = tuple(os.fspath(f) for f in self.files)
             if not files:
                 raise ValueError(f"{owner}.files: got an empty list; pass None for all files")
-            if self.split == "test":
+            if self.split != "all":
                 raise ValueError(
-                    f"{owner}.files: the test split is the one official test file; "
-                    f"drop files={list(files)} or choose split='all'"
+                    f"{owner}.files: files={list(files)} are chosen by name, split="
+                    f"{self.split!r} by its own list; give one of the two"
                 )
             object.__setattr__(self, "files", files)
+        if self.split == "test" and self.stride != 1:
+            raise ValueError(
+                f"{owner}.stride: the test split's windows are its file's blocks, so a stride of "
+                f"{self.stride} has no meaning there; leave it at 1"
+            )
 
     def make_source(self) -> ApolloScapeSource:
         return ApolloScapeSource(self)
@@ -86,24 +90,29 @@ class ApolloScapeSource:
 
     def __init__(self, config: ApolloScapeConfig) -> None:
         self.config = config
-        folder = resolve_data_dir(config.data_dir)
         if config.split == "test":
-            paths = [test_file(folder)]
+            paths = [test_file(config.data_dir)]
         else:
             names = config.files
             if names is None and config.split == "validation":
                 names = VALIDATION_FILES
-            paths = select_files(folder, names)
+            paths = select_files(config.data_dir, names)
             if config.files is None and config.split == "train":
                 paths = [p for p in paths if p.name not in VALIDATION_FILES]
         self.paths: tuple[Path, ...] = tuple(paths)
-        self._by_name = {p.name: p for p in self.paths} | {p.stem: p for p in self.paths}
-        self._by_name |= {str(p): p for p in self.paths}
+        names = [p.name for p in self.paths]
+        # Two files of one name (recordings in two folders) are each named by their path.
+        self._names = tuple(p.name if names.count(p.name) == 1 else str(p) for p in self.paths)
+        self._by_name = {str(p): p for p in self.paths}
+        for name, path in zip(self._names, self.paths, strict=True):
+            if name == path.name:
+                self._by_name |= {path.name: path, path.stem: path}
         self._windows: dict[Path, SceneBatch] = {}
 
     def episodes(self) -> tuple[str, ...]:
-        """The file names, in the order given (sorted by name by default)."""
-        return tuple(p.name for p in self.paths)
+        """The file names (paths where two share a name), in the order given (sorted by name
+        by default)."""
+        return self._names
 
     def sample_episode(self, rng: np.random.Generator, episode: str | None = None) -> SceneBatch:
         if episode is None:

@@ -14,6 +14,7 @@ The batch axis is optional: an unbatched observation gives an unbatched predicti
 from __future__ import annotations
 
 import difflib
+import inspect
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import ClassVar
@@ -65,12 +66,26 @@ class Predictor(ABC):
         # Unobserved entries may hold anything (NaN included): models see zeros there.
         history = np.where(history_mask[..., None], history, np.float32(0))
         prediction = self.predict_batch(history, history_mask, category)
-        prediction = np.asarray(prediction, np.float32)
+        with np.errstate(over="ignore"):  # beyond float32's range reads inf, refused below
+            prediction = np.asarray(prediction, np.float32)
         if prediction.shape != (b, n, FUTURE_STEPS, 2):
-            raise RuntimeError(
+            raise ValueError(
                 f"{type(self).__name__}.predict_batch returned shape {prediction.shape}, "
                 f"expected {(b, n, FUTURE_STEPS, 2)}"
             )
+        finite = np.isfinite(prediction)
+        present = history_mask[:, :, -1]  # the agents that are scored and submitted
+        bad = ~finite & present[..., None, None]
+        if bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{type(self).__name__}.predict_batch returned {prediction[index]} at index "
+                f"{index if batched else index[1:]} "
+                f"({'scene, ' if batched else ''}agent, step, x|y), an agent present at the "
+                "last history frame: its forecast must be finite"
+            )
+        # The other slots are never scored: their non-finite values read 0, as in any action.
+        prediction = np.where(finite, prediction, np.float32(0))
         return prediction if batched else prediction[0]
 
     @abstractmethod
@@ -88,7 +103,9 @@ class Predictor(ABC):
     def load(cls, checkpoint: str | None = None) -> Predictor:
         """The predictor from a checkpoint, or its default (shipped weights, if learned)."""
         if checkpoint is not None:
-            raise ValueError(f"predictor {cls.name!r} takes no checkpoint, got {checkpoint!r}")
+            raise ValueError(
+                f"predictor {cls.name or cls.__name__!r} takes no checkpoint, got {checkpoint!r}"
+            )
         return cls()
 
 
@@ -99,8 +116,21 @@ def register_predictor(name: str, predictor_class: type[Predictor]) -> type[Pred
     """Make ``predictor_class`` available as ``name`` to ``make_predictor`` and the CLI."""
     if not (isinstance(predictor_class, type) and issubclass(predictor_class, Predictor)):
         raise TypeError(f"register_predictor: expected a Predictor subclass, got {predictor_class}")
+    if inspect.isabstract(predictor_class):
+        missing = ", ".join(sorted(predictor_class.__abstractmethods__))
+        raise TypeError(f"register_predictor: {predictor_class.__name__} does not define {missing}")
+    shipped = _REGISTRY.get(name)
+    if shipped is not None and shipped is not predictor_class and _is_shipped(shipped):
+        raise ValueError(
+            f"register_predictor: {name!r} is s2t_gym's {shipped.__name__}; register "
+            f"{predictor_class.__name__} under a name of its own"
+        )
     _REGISTRY[name] = predictor_class
     return predictor_class
+
+
+def _is_shipped(cls: type) -> bool:
+    return cls.__module__.split(".")[0] == __name__.split(".")[0]
 
 
 def registered_predictors() -> list[str]:
