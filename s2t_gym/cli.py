@@ -410,8 +410,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
         print(f"s2t-gym {args.command}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"s2t-gym {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as error:
+        print(f"s2t-gym {args.command}: {error or 'interrupted'}", file=sys.stderr)
         return 130
 
 

@@ -151,9 +151,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def checkpoint_file(text: str) -> str:
-    """argparse type of ``--out``: a file to write, not a folder (checked before training)."""
-    if Path(text).is_dir():
+    """argparse type of ``--out``: a file that can be written (checked before training)."""
+    path = Path(text)
+    if path.is_dir() or text.endswith(("/", os.sep)):
         raise argparse.ArgumentTypeError(f"{text} is a folder; name the checkpoint file in it")
+    folder = next((p for p in path.absolute().parents if p.exists()), None)
+    if folder is not None and not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: {folder} is a file, not a folder")
+    if folder is not None and not os.access(folder, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text}: cannot write in {folder}")
     return text
 
 
@@ -263,10 +269,12 @@ def run_train(args: argparse.Namespace) -> int:
     )
     if int(os.environ.get("RANK", "0")) == 0:
         best = summary["best"]
+        rotations = config.test_rotations or cls.default_test_rotations
         scores = (
             f"best WSADE {best['WSADE']:.4f} WSFDE {best['WSFDE']:.4f} "
             f"(over the categories present {best.get(SELECTION_KEY, float('nan')):.4f})"
-            f" at step {summary['best_step']}"
+            f" at step {summary['best_step']}, validated with {config.val_rotations} test "
+            f"rotation(s), where the checkpoint averages {rotations}"
             if best
             else "no validation"
         )

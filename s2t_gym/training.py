@@ -22,6 +22,8 @@ import dataclasses
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,6 +147,11 @@ class TrainConfig:
                 raise ValueError(
                     f"TrainConfig.{name}: expected at least 1, got {getattr(self, name)}"
                 )
+        if not 0 <= self.decay_steps <= self.steps:
+            raise ValueError(
+                f"TrainConfig.decay_steps: expected 0 to steps ({self.steps}), got "
+                f"{self.decay_steps}; a shorter run wants a shorter decay (--decay-steps)"
+            )
         for name in ("lr", "lr_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)}")
@@ -503,13 +510,20 @@ def train(
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
 
     train_files = sorted({Path(str(source)).name for source in train_windows.source})
-    if val_windows is not None:
-        shared = sorted(set(train_files) & {Path(str(s)).name for s in val_windows.source})
-        if shared:
-            raise ValueError(
-                f"the files {shared} are both trained on and validated on, so validation would "
-                "pick weights by data they learned; validate on other files (or on none)"
-            )
+    validated = val_windows is not None and len(val_windows) > 0
+    val_files = sorted({Path(str(s)).name for s in val_windows.source}) if validated else []
+    shared = sorted(set(train_files) & set(val_files))
+    if shared:
+        raise ValueError(
+            f"the files {shared} are both trained on and validated on, so validation would "
+            "pick weights by data they learned; validate on other files (or on none)"
+        )
+    if not resume and (state_path.exists() or out.exists()):
+        raise ValueError(
+            f"{out}: a run's files are there already ({out.name}"
+            f"{' and its state' if state_path.exists() else ''}); pass --resume "
+            "(resume=True) to continue that run, or choose another --out"
+        )
     device = torch.device(device)
     torch.manual_seed(config.seed)
     model = cls.model_class(model_config).to(device)
@@ -522,20 +536,38 @@ def train(
         state = load_checkpoint_file(
             state_path, "training state to resume from", "delete it to start the run afresh"
         )
+        missing = sorted({"predictor", "model", "optimizer", "step", "summary"} - set(state))
+        if missing:
+            raise ValueError(
+                f"{state_path}: not a training state (no {', '.join(missing)}); it is written "
+                "by `s2t-gym train` beside --out, delete it to start the run afresh"
+            )
+        if state["predictor"] != cls.name:
+            raise ValueError(
+                f"{state_path}: cannot resume, it is a run of {state['predictor']!r}, "
+                f"not {cls.name!r}"
+            )
+        if state["step"] > config.steps:
+            raise ValueError(
+                f"{state_path}: cannot resume, the run is at step {state['step']}, beyond "
+                f"steps={config.steps}"
+            )
         # Fields added to either config after a run started take their defaults there.
         saved = {**dataclasses.asdict(TrainConfig()), **state["train_config"]}
         # A run may be lengthened, or its final decay changed, where the steps already taken
         # keep their rates: its weights then go on as a run started with the new settings
-        # would (its validations stay at the old schedule's steps).
-        changed = _differences(saved, dataclasses.asdict(config), ("steps", "decay_steps"))
+        # would (its validations stay at the old schedule's steps). How often it saves
+        # changes nothing it learns.
+        changed = _differences(
+            saved, dataclasses.asdict(config), ("steps", "decay_steps", "checkpoint_every")
+        )
         saved_model = {**dataclasses.asdict(cls.config_class()), **state["config"]}
         changed += _differences(saved_model, dataclasses.asdict(model_config), ())
         # States saved before the files and processes were recorded resume unchecked.
-        for key, current in (("train_files", train_files), ("processes", world)):
+        recorded = (("train_files", train_files), ("val_files", val_files), ("processes", world))
+        for key, current in recorded:
             if state.get(key, current) != current:
                 changed.append(f"{key}: {_brief(state[key])} -> {_brief(current)}")
-        if state["predictor"] != cls.name:
-            changed.insert(0, f"predictor: {state['predictor']!r} -> {cls.name!r}")
         before = TrainConfig(**{f.name: saved[f.name] for f in dataclasses.fields(TrainConfig)})
         if any(
             noam_rate(s, before, d_model) != noam_rate(s, config, d_model)
@@ -565,7 +597,8 @@ def train(
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
         raise ValueError(f"{data.size} training windows are too few for {world} x batch size")
-    writer = _writer(log_dir) if rank == 0 and log_dir is not None else None
+    # A resumed run's log drops what a killed call logged after its last saved step.
+    writer = _writer(log_dir, step) if rank == 0 and log_dir is not None else None
     bar = _progress(step, config.steps, enabled=progress and rank == 0)
     started, epoch_cache = time.monotonic(), (-1, [])
     earlier_seconds = summary.get("train_seconds", 0.0)  # of the runs this one resumes
@@ -582,12 +615,14 @@ def train(
             "step": step,
             "summary": summary,
             "train_files": train_files,
+            "val_files": val_files,
             "processes": world,
         }
         save_checkpoint(state_path, state)
 
-    def publish(scores: dict[str, float] | None) -> None:
-        """Write ``out`` when the validated weights are the best so far (or no validation)."""
+    def publish(scores: dict[str, float] | None, select: bool = True) -> None:
+        """Write ``out`` when the validated weights are the best so far (or no validation);
+        with ``select`` False, write them without making them the best to beat."""
         final = ema if ema is not None else model
         best = summary["best"]
         # States saved before the selection key existed resume with their WSADE.
@@ -596,7 +631,7 @@ def train(
             or best is None
             or scores[SELECTION_KEY] < best.get(SELECTION_KEY, best["WSADE"])
         ):
-            if scores is not None:
+            if scores is not None and select:
                 summary["best"], summary["best_step"] = scores, step
             cls(
                 model_config,
@@ -611,13 +646,14 @@ def train(
                 scores=scores,
             )
 
-    def validate_and_publish() -> None:
+    def validate_and_publish(select: bool = True) -> None:
         final = ema if ema is not None else model
         scores = validate(cls(model_config, final, config.val_rotations), validation)
-        summary["history"].append(
-            {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
-        )
-        publish(scores)
+        if select:
+            summary["history"].append(
+                {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
+            )
+        publish(scores, select)
         logger.info(
             "step %d loss %.4f val WSADE %.4f WSFDE %.4f %s %.4f",
             step,
@@ -632,61 +668,75 @@ def train(
                 writer.add_scalar(f"val/{key}", scores[key], step)
 
     loss_value = float("nan")
-    while step < config.steps:
-        epoch, position = divmod(step, per_epoch)
-        if epoch_cache[0] != epoch:
-            epoch_cache = (
-                epoch,
-                data.batches(config.batch_size, _generator(config.seed, epoch, 0)),
-            )
-        index = epoch_cache[1][position * world + rank]
-        generator = _generator(config.seed, step, rank + 1)
-        torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
-        batch = augmented(data.batch(index), generator, config)
-        batch = {k: v.to(device) for k, v in batch.items()}
-        rate = noam_rate(step, config, d_model)
-        loss = optimizer_step(trained, optimizer, batch, config, weights, rate)
-        if ema is not None:
-            update_average(ema, model, step, config)
-        step += 1
-        loss_value = float(loss.detach())
-        if writer is not None:
-            writer.add_scalar("train/loss", loss_value, step)
-            writer.add_scalar("train/lr", noam_rate(step - 1, config, d_model), step)
-        if rank == 0:
-            if validation is not None and (step % config.val_every == 0 or step == config.steps):
-                validate_and_publish()
-            elif validation is None and step % config.checkpoint_every == 0:
-                publish(None)
-            if step % config.checkpoint_every == 0 or step == config.steps:
-                save_state()
-            bar.update(1)
-            best = summary["best"]
-            bar.set_postfix(
-                loss=f"{loss_value:.3f}",
-                val_WSADE=f"{best.get(SELECTION_KEY, best['WSADE']):.3f}" if best else "-",
-                refresh=False,  # redraws follow the bar's mininterval, not every step
-            )
-        # Checked after a step, so that every call trains at least one and never publishes
-        # weights it did not train.
-        if (
-            minutes is not None
-            and step < config.steps
-            and _out_of_time(started, minutes, distributed)
-        ):
-            logger.info("stopping after %.1f minutes at step %d", minutes, step)
-            break
+    interrupted = _Interrupts()
+    try:
+        while step < config.steps:
+            epoch, position = divmod(step, per_epoch)
+            if epoch_cache[0] != epoch:
+                epoch_cache = (
+                    epoch,
+                    data.batches(config.batch_size, _generator(config.seed, epoch, 0)),
+                )
+            index = epoch_cache[1][position * world + rank]
+            generator = _generator(config.seed, step, rank + 1)
+            torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
+            batch = augmented(data.batch(index), generator, config)
+            batch = {k: v.to(device) for k, v in batch.items()}
+            rate = noam_rate(step, config, d_model)
+            loss = optimizer_step(trained, optimizer, batch, config, weights, rate)
+            if ema is not None:
+                update_average(ema, model, step, config)
+            step += 1
+            loss_value = float(loss.detach())
+            if writer is not None:
+                writer.add_scalar("train/loss", loss_value, step)
+                writer.add_scalar("train/lr", noam_rate(step - 1, config, d_model), step)
+            if rank == 0:
+                if validation is not None and (
+                    step % config.val_every == 0 or step == config.steps
+                ):
+                    validate_and_publish()
+                elif validation is None and step % config.checkpoint_every == 0:
+                    publish(None)
+                if step % config.checkpoint_every == 0 or step == config.steps:
+                    save_state()
+                bar.update(1)
+                best = summary["best"]
+                bar.set_postfix(
+                    loss=f"{loss_value:.3f}",
+                    val_WSADE=f"{best.get(SELECTION_KEY, best['WSADE']):.3f}" if best else "-",
+                    refresh=False,  # redraws follow the bar's mininterval, not every step
+                )
+            # Checked after a step, so that every call trains at least one and never publishes
+            # weights it did not train; under DDP every rank stops at the same step.
+            if step < config.steps and _should_stop(
+                minutes is not None and time.monotonic() - started > 60 * minutes,
+                interrupted.received,
+                distributed,
+            ):
+                break
+    finally:
+        interrupted.restore()
+    stopped = step < config.steps
     if rank == 0:
+        if stopped and interrupted.received:
+            logger.warning("interrupted at step %d; resume with --resume", step)
+        elif stopped:
+            logger.info("stopping after %.1f minutes at step %d", minutes, step)
         if validation is None:
             publish(None)
-        elif not summary["history"] or summary["history"][-1]["step"] != step:
-            validate_and_publish()  # stopped by the clock between validations
+        elif stopped and summary["best"] is None and not interrupted.received:
+            # Stopped by the clock before the first validation: the weights so far, outside
+            # the selection, so that resuming picks the same best as an unbroken run.
+            validate_and_publish(select=False)
         save_state()
         bar.close()
         if writer is not None:
             writer.close()
     if distributed:
         dist.barrier()
+    if stopped and interrupted.received:
+        raise KeyboardInterrupt(f"interrupted at step {step}; its state is in {state_path}")
     seconds = time.monotonic() - started
     summary.update(
         step=step,
@@ -698,12 +748,43 @@ def train(
     return summary
 
 
-def _out_of_time(started: float, minutes: float, distributed: bool) -> bool:
-    """Whether the time is up; under DDP every rank stops at the same step."""
-    late = torch.tensor(float(time.monotonic() - started > 60 * minutes))
+def _should_stop(late: bool, interrupted: bool, distributed: bool) -> bool:
+    """Whether to stop now; under DDP, whether any rank would."""
+    stop = late or interrupted
     if distributed:
-        dist.all_reduce(late, op=dist.ReduceOp.MAX)
-    return bool(late)
+        flag = torch.tensor(float(stop))
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        stop = bool(flag)
+    return stop
+
+
+class _Interrupts:
+    """Ctrl-C and SIGTERM during training: the first is noted, so that the step in progress
+    ends and its state is saved; another, a second or more later, stops at once."""
+
+    RELAYED_SECONDS = 1.0
+    """torchrun relays a terminal's Ctrl-C to its workers, which the terminal sent them too:
+    one key press arrives twice within this time."""
+
+    def __init__(self) -> None:
+        self.received = False
+        self._first = 0.0
+        self._before: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._before[signum] = signal.signal(signum, self._note)
+
+    def _note(self, signum: int, frame: Any) -> None:
+        if not self.received:
+            self.received, self._first = True, time.monotonic()
+            logger.warning("%s: stopping after this step", signal.Signals(signum).name)
+        elif time.monotonic() - self._first > self.RELAYED_SECONDS:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for signum, handler in self._before.items():
+            signal.signal(signum, handler)
+        self._before.clear()
 
 
 def _generator(seed: int, index: int, stream: int) -> torch.Generator:
@@ -711,10 +792,10 @@ def _generator(seed: int, index: int, stream: int) -> torch.Generator:
     return torch.Generator().manual_seed(((seed * 1_000_003 + index) * 1009 + stream) % 2**63)
 
 
-def _writer(log_dir: str | os.PathLike[str]) -> Any:
+def _writer(log_dir: str | os.PathLike[str], step: int) -> Any:
     from torch.utils.tensorboard import SummaryWriter
 
-    return SummaryWriter(str(log_dir))
+    return SummaryWriter(str(log_dir), purge_step=step + 1 if step else None)
 
 
 def _progress(start: int, total: int, enabled: bool) -> Any:

@@ -8,6 +8,7 @@ import datetime
 import math
 import os
 import re
+import struct
 import zipfile
 
 import numpy as np
@@ -497,6 +498,22 @@ def test_a_zip_that_is_no_torch_archive_is_called_damaged(tmp_path):
     with zipfile.ZipFile(path, "w") as archive:
         archive.writestr("notes.txt", "not a checkpoint")
     with pytest.raises(ValueError, match=r"other\.pt: cannot read the checkpoint: it is damaged"):
+        make_predictor("s2tnet", str(path))
+
+
+def test_a_checkpoint_with_a_flipped_byte_is_called_damaged(tmp_path):
+    path = tmp_path / "flipped.pt"
+    S2TNetPredictor.load("heldout").save(path)
+    with zipfile.ZipFile(path) as archive:
+        tensors = [info for info in archive.infolist() if "/data/" in info.filename]
+        largest = max(tensors, key=lambda info: info.file_size)  # a weight matrix's bytes
+    raw = bytearray(path.read_bytes())
+    # The entry's data follows its 30-byte local header, name and extra field.
+    name_length, extra_length = struct.unpack("<HH", raw[largest.header_offset + 26 :][:4])
+    start = largest.header_offset + 30 + name_length + extra_length
+    raw[start + largest.file_size // 2] ^= 0xFF  # one weight's byte: torch alone loads it
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=rf"it is damaged .*{largest.filename} fails its checksum"):
         make_predictor("s2tnet", str(path))
 
 

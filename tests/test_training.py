@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import signal
 import socket
 
 import numpy as np
@@ -13,6 +14,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+import s2t_gym.training
 from s2t_gym.cli import build_parser, main
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
@@ -431,20 +433,78 @@ def test_resume_refuses_other_training_files(tmp_path, windows, held_out):
         train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
 
 
+def test_a_run_is_never_overwritten_nor_resumed_onto_other_terms(tmp_path, windows, held_out):
+    out = tmp_path / "m.pt"
+    config = TrainConfig(steps=4, **FAST)
+    train("s2tnet", windows, held_out, out, config, SMALL, progress=False)
+    with pytest.raises(ValueError, match=r"m.pt: a run's files are there already \(m.pt and its"):
+        train("s2tnet", windows, held_out, out, config, SMALL, progress=False)
+    longer = TrainConfig(steps=8, **FAST)
+    with pytest.raises(ValueError, match=r"val_files: \['result_9048_1_frame.txt'\] -> \[\]"):
+        train("s2tnet", windows, None, out, longer, SMALL, resume=True, progress=False)
+    with pytest.raises(ValueError, match="it is a run of 's2tnet', not 'grip'"):
+        train("grip", windows, held_out, out, longer, resume=True, progress=False)
+    with pytest.raises(ValueError, match="the run is at step 4, beyond steps=2"):
+        shorter = TrainConfig(steps=2, **FAST)
+        train("s2tnet", windows, held_out, out, shorter, SMALL, resume=True, progress=False)
+    saving_less = TrainConfig(steps=6, **{**FAST, "checkpoint_every": 3})  # learns the same
+    summary = train(
+        "s2tnet", windows, held_out, out, saving_less, SMALL, resume=True, progress=False
+    )
+    assert summary["step"] == 6
+    published = torch.load(out, weights_only=True)
+    torch.save(published, f"{out}.state.pt")  # a model where the state should be
+    with pytest.raises(ValueError, match=r"m.pt.state.pt: not a training state \(no optimizer"):
+        train("s2tnet", windows, held_out, out, longer, SMALL, resume=True, progress=False)
+
+
+def test_an_interrupted_run_saves_its_step_and_resumes_as_an_unbroken_run(
+    tmp_path, windows, monkeypatch
+):
+    config = TrainConfig(steps=7, ema_decay=0.9, **{**FAST, "checkpoint_every": 100})
+    train("s2tnet", windows, None, tmp_path / "a.pt", config, SMALL, progress=False)
+    average = s2t_gym.training.update_average
+
+    def interrupt_at_step_3(ema, model, step, config):
+        average(ema, model, step, config)
+        if step == 2:  # 0-based: the third step, before the run's first save
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(s2t_gym.training, "update_average", interrupt_at_step_3)
+    out = tmp_path / "b.pt"
+    with pytest.raises(KeyboardInterrupt, match="interrupted at step 3; its state is in"):
+        train("s2tnet", windows, None, out, config, SMALL, progress=False)
+    assert torch.load(f"{out}.state.pt", weights_only=True)["step"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    monkeypatch.setattr(s2t_gym.training, "update_average", average)
+    train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
+    a, b = (torch.load(tmp_path / f"{n}.pt.state.pt", weights_only=True) for n in "ab")
+    assert a["step"] == b["step"] == 7
+    assert _weights_equal(a["model"], b["model"]) and _weights_equal(a["ema"], b["ema"])
+
+
 def test_files_both_trained_on_and_validated_on_are_refused(tmp_path, windows):
     with pytest.raises(ValueError, match=r"\['result_9048_3_frame.txt'\] are both trained on"):
         train("s2tnet", windows, windows[np.arange(8)], tmp_path / "m.pt", TrainConfig(**FAST))
 
 
-def test_a_run_stopped_by_the_clock_validates_and_publishes_its_weights(
+def test_a_run_stopped_by_the_clock_publishes_and_resumes_as_an_unbroken_run(
     tmp_path, windows, held_out
 ):
-    out = tmp_path / "m.pt"
-    config = TrainConfig(steps=100, **FAST)
+    config = TrainConfig(steps=8, **FAST)
+    unbroken = train("s2tnet", windows, held_out, tmp_path / "a.pt", config, SMALL, progress=False)
+    out = tmp_path / "b.pt"
     summary = train("s2tnet", windows, held_out, out, config, SMALL, minutes=0, progress=False)
-    assert summary["step"] == 1 and summary["best_step"] == 1  # a call trains one step at least
-    assert [entry["step"] for entry in summary["history"]] == [1]
+    assert summary["step"] == 1  # a call trains one step at least
+    # Its weights are published before any validation, outside the selection ...
+    assert summary["best"] is None and summary["history"] == []
     assert make_predictor("s2tnet", str(out)).train_files == ["result_9048_3_frame.txt"]
+    # ... so that resuming picks the same best, with the same weights, as the unbroken run.
+    resumed = train("s2tnet", windows, held_out, out, config, SMALL, resume=True, progress=False)
+    assert resumed["best_step"] == unbroken["best_step"]
+    assert resumed["history"] == unbroken["history"]
+    a, b = (torch.load(tmp_path / name, weights_only=True)["model"] for name in ("a.pt", "b.pt"))
+    assert all(torch.equal(a[key], b[key]) for key in a)
 
 
 def test_a_batch_with_every_agent_removed_still_takes_a_step(windows):
@@ -565,6 +625,7 @@ def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys
     assert main(args) == 0
     first = capsys.readouterr().out
     assert "best WSADE" in first and "resumed" not in first
+    assert "validated with 1 test rotation(s), where the checkpoint averages 2" in first
     # Lengthened and resumed: the time of the call, then that of the whole run.
     assert main([*args, "--steps", "6", "--resume"]) == 0
     assert re.search(
@@ -642,12 +703,17 @@ def test_cli_train_accepts_zero_where_zero_means_something(capsys):
         (["--out", "."], "argument --out: . is a folder; name the checkpoint file in it"),
         (["--device", "gpu"], "argument --device: invalid choice: 'gpu'"),
         (["--minutes", "0"], "argument --minutes: expected a number > 0, got '0'"),
+        (["--out", "runs/new/"], "argument --out: runs/new/ is a folder; name the checkpoint"),
+        (["--out", "{file}/m.pt"], "{file} is a file, not a folder"),
     ],
 )
-def test_cli_train_checks_where_and_on_what_before_training(given, message, capsys):
+def test_cli_train_checks_where_and_on_what_before_training(given, message, capsys, tmp_path):
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    given = [item.format(file=a_file) for item in given]
     with pytest.raises(SystemExit) as error:
         main(["train", "--predictor", "s2tnet", "--out", "m.pt", *given])
-    assert error.value.code == 2 and message in capsys.readouterr().err
+    assert error.value.code == 2 and message.format(file=a_file) in capsys.readouterr().err
 
 
 def test_shipped_weights_carry_the_recipe_that_trained_them():
@@ -676,7 +742,10 @@ def test_recipe_options_yield_to_the_ones_given_and_keep_the_global_batch():
     parser = build_parser("train")
     base = ["train", "--predictor", "s2tnet", "--recipe", "heldout", "--out", "m.pt"]
     recipe = Recipe.of("s2tnet", "heldout")
-    alone = train_config(parser.parse_args([*base, "--steps", "3", "--no-backwards"]), recipe, 1)
+    short = [*base, "--steps", "3", "--no-backwards"]
+    with pytest.raises(ValueError, match="decay_steps: expected 0 to steps \\(3\\), got 1500"):
+        train_config(parser.parse_args(short), recipe, 1)  # the recipe's decay is longer
+    alone = train_config(parser.parse_args([*short, "--decay-steps", "1"]), recipe, 1)
     assert alone.steps == 3 and not alone.backwards and alone.batch_size == 32
     assert alone.lr_scale == recipe.train_config.lr_scale == 0.127
     pair = train_config(parser.parse_args(base), recipe, 2)

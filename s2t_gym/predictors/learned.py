@@ -77,7 +77,13 @@ def load_checkpoint_file(
     to load untrusted objects.
     """
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        loaded = torch.load(path, map_location="cpu", weights_only=True)
+        # torch does not check the archive's checksums: a flipped byte would load as a weight.
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+        if damaged is not None:
+            raise ValueError(f"its entry {damaged} fails its checksum")
+        return loaded
     except Exception as error:
         if not zipfile.is_zipfile(path):
             reason = "it is not a torch archive (another kind of file, or one cut short)"
