@@ -579,6 +579,15 @@ def train(
             )
         if changed:
             raise ValueError(f"{state_path}: cannot resume, the run's settings differ: {changed}")
+        threads = torch.get_num_threads()
+        if state.get("threads", threads) != threads:
+            logger.warning(
+                "resuming on %d threads a run saved on %d: it goes on as it would have, but not "
+                "to the bit (float sums split otherwise); --threads %d repeats it exactly",
+                threads,
+                state["threads"],
+                state["threads"],
+            )
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         if ema is not None:
@@ -617,6 +626,7 @@ def train(
             "train_files": train_files,
             "val_files": val_files,
             "processes": world,
+            "threads": torch.get_num_threads(),
         }
         save_checkpoint(state_path, state)
 

@@ -433,7 +433,9 @@ def test_resume_refuses_other_training_files(tmp_path, windows, held_out):
         train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
 
 
-def test_a_run_is_never_overwritten_nor_resumed_onto_other_terms(tmp_path, windows, held_out):
+def test_a_run_is_never_overwritten_nor_resumed_onto_other_terms(
+    tmp_path, windows, held_out, caplog
+):
     out = tmp_path / "m.pt"
     config = TrainConfig(steps=4, **FAST)
     train("s2tnet", windows, held_out, out, config, SMALL, progress=False)
@@ -448,10 +450,14 @@ def test_a_run_is_never_overwritten_nor_resumed_onto_other_terms(tmp_path, windo
         shorter = TrainConfig(steps=2, **FAST)
         train("s2tnet", windows, held_out, out, shorter, SMALL, resume=True, progress=False)
     saving_less = TrainConfig(steps=6, **{**FAST, "checkpoint_every": 3})  # learns the same
-    summary = train(
-        "s2tnet", windows, held_out, out, saving_less, SMALL, resume=True, progress=False
-    )
+    state = torch.load(f"{out}.state.pt", weights_only=True)
+    torch.save({**state, "threads": 2}, f"{out}.state.pt")  # as if saved on two threads
+    with caplog.at_level("WARNING", logger="s2t_gym.training"):
+        summary = train(
+            "s2tnet", windows, held_out, out, saving_less, SMALL, resume=True, progress=False
+        )
     assert summary["step"] == 6
+    assert "resuming on 1 threads a run saved on 2" in caplog.text
     published = torch.load(out, weights_only=True)
     torch.save(published, f"{out}.state.pt")  # a model where the state should be
     with pytest.raises(ValueError, match=r"m.pt.state.pt: not a training state \(no optimizer"):
