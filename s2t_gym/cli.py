@@ -93,7 +93,7 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("all", "train", "validation"),
         default=None,
         help="all 53 training files (all, the default), the 8 held-out validation files, or "
-        "the 45 others (train); not with --files, which chooses the files itself",
+        "the 45 others (train); not with --files, which chooses them itself",
     )
 
 
@@ -293,6 +293,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 def run_evaluate(args: argparse.Namespace) -> int:
     from s2t_gym.evaluation import evaluate
 
+    if args.split is not None and args.files is not None:
+        raise ValueError("--split and --files both choose the files; give one of the two")
     predictor = build_predictor(args, traffic=args.source)
     # Only the options given reach the source's config, so that a source without files or
     # strides (a simulator) gets no ApolloScape defaults and rejects ApolloScape options.

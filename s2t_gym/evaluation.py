@@ -19,6 +19,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from s2t_gym.data.highway import warn_if_not_trained_on
+from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.envs.config import PredictionConfig, check_int
 from s2t_gym.envs.highway import HighwaySource
 from s2t_gym.envs.prediction import PredictionEnv
@@ -181,7 +182,8 @@ def _episode_plan(
                 f"{len(named)} episodes; each is played once at most"
             )
         # Files drawn without repeats: one scored twice would count its windows twice.
-        episodes = list(np.random.default_rng(seed).permutation(np.array(named))[:episodes])
+        drawn = np.random.default_rng(seed).permutation(len(named))[:episodes]
+        episodes = [named[i] for i in drawn]
     if episodes is None:
         if not named:
             raise ValueError(
@@ -209,7 +211,9 @@ def _playable(
         return plan, max_windows
     rng = np.random.default_rng(0)  # unused by named episodes
     playable, total, short = [], 0, []
-    loaded: dict[int, str] = {}  # id of an episode's windows -> the name that loaded them
+    # id of an episode's windows -> the name that loaded them, and the windows, kept alive
+    # so that no later episode's windows can take over their id.
+    loaded: dict[int, tuple[str, SceneBatch]] = {}
     for kwargs in plan:
         name = kwargs["options"]["episode"]
         try:
@@ -220,9 +224,9 @@ def _playable(
         # A file named twice (by its name and its stem, say) comes back as the same windows.
         if id(windows) in loaded:
             raise ValueError(
-                f"evaluate: episodes {loaded[id(windows)]!r} and {name!r} are the same one"
+                f"evaluate: episodes {loaded[id(windows)][0]!r} and {name!r} are the same one"
             )
-        loaded[id(windows)] = name
+        loaded[id(windows)] = name, windows
         total += windows.batch_size
         playable.append(kwargs)
     if not playable:

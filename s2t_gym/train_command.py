@@ -276,6 +276,8 @@ def run_train(args: argparse.Namespace) -> int:
             f" at step {summary['best_step']}, validated with {config.val_rotations} test "
             f"rotation(s), where the checkpoint averages {rotations}"
             if best
+            else "stopped before its first validation: the weights so far, not yet selected"
+            if val_paths
             else "no validation"
         )
         seconds = f"{summary['seconds']:.0f} s"

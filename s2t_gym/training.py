@@ -490,12 +490,17 @@ def train(
     """Train ``predictor_name``; write the best (or last) model to ``out``.
 
     The resumable training state goes to ``<out>.state.pt`` every ``checkpoint_every`` steps;
-    ``resume=True`` continues from it (an error if its configs differ from these, except a
-    new ``steps`` or ``decay_steps`` that leaves the rates of the steps taken unchanged). Stops
-    after ``config.steps`` steps, or at the first step to end past ``minutes`` of wall-clock
-    time. Returns a summary: step reached, best validation scores, seconds spent by this call and
-    by all the calls of the run (``train_seconds``, resumed ones included), and this
-    process's trained ``model`` (the nn.Module).
+    ``resume=True`` continues from it. Without ``resume``, an ``out`` or state already there
+    is an error, never overwritten; so is a resume whose predictor, configs, training or
+    validation files or processes differ from the state's, except a new ``checkpoint_every``,
+    or a new ``steps`` (not below the state's step) or ``decay_steps`` that leaves the rates
+    of the steps taken unchanged.
+
+    Stops after ``config.steps`` steps, or at the first step to end past ``minutes`` of
+    wall-clock time; a SIGINT or SIGTERM ends the step in progress, saves the state and
+    raises ``KeyboardInterrupt``. Returns a summary: step reached, best validation scores,
+    seconds spent by this call and by all the calls of the run (``train_seconds``, resumed
+    ones included), and this process's trained ``model`` (the nn.Module).
     """
     config = config or TrainConfig()
     cls = predictor_class(predictor_name)
@@ -523,6 +528,11 @@ def train(
             f"{out}: a run's files are there already ({out.name}"
             f"{' and its state' if state_path.exists() else ''}); pass --resume "
             "(resume=True) to continue that run, or choose another --out"
+        )
+    if resume and out.exists() and not state_path.exists():
+        raise ValueError(
+            f"{out}: a model is there without its state {state_path.name}, so there is no run "
+            "to resume and a new one would overwrite it; choose another --out"
         )
     device = torch.device(device)
     torch.manual_seed(config.seed)
@@ -665,19 +675,20 @@ def train(
             )
         publish(scores, select)
         logger.info(
-            "step %d loss %.4f val WSADE %.4f WSFDE %.4f %s %.4f",
+            "step %d loss %.4f val WSADE %.4f WSFDE %.4f %s %.4f%s",
             step,
             loss_value,
             scores["WSADE"],
             scores["WSFDE"],
             SELECTION_KEY,
             scores[SELECTION_KEY],
+            "" if select else " (published outside the selection)",
         )
-        if writer is not None:
+        if writer is not None and select:
             for key in ("WSADE", "WSFDE", "ADEv", "ADEp", "ADEb", SELECTION_KEY):
                 writer.add_scalar(f"val/{key}", scores[key], step)
 
-    loss_value = float("nan")
+    loss_value, signalled = float("nan"), False
     interrupted = _Interrupts()
     try:
         while step < config.steps:
@@ -719,23 +730,22 @@ def train(
                 )
             # Checked after a step, so that every call trains at least one and never publishes
             # weights it did not train; under DDP every rank stops at the same step.
-            if step < config.steps and _should_stop(
-                minutes is not None and time.monotonic() - started > 60 * minutes,
-                interrupted.received,
-                distributed,
-            ):
-                break
+            if step < config.steps:
+                late = minutes is not None and time.monotonic() - started > 60 * minutes
+                late, signalled = _any_rank(late, interrupted.received, distributed)
+                if late or signalled:
+                    break
     finally:
         interrupted.restore()
     stopped = step < config.steps
     if rank == 0:
-        if stopped and interrupted.received:
+        if stopped and signalled:
             logger.warning("interrupted at step %d; resume with --resume", step)
         elif stopped:
             logger.info("stopping after %.1f minutes at step %d", minutes, step)
         if validation is None:
             publish(None)
-        elif stopped and summary["best"] is None and not interrupted.received:
+        elif stopped and summary["best"] is None and not signalled:
             # Stopped by the clock before the first validation: the weights so far, outside
             # the selection, so that resuming picks the same best as an unbroken run.
             validate_and_publish(select=False)
@@ -745,7 +755,7 @@ def train(
             writer.close()
     if distributed:
         dist.barrier()
-    if stopped and interrupted.received:
+    if stopped and signalled:
         raise KeyboardInterrupt(f"interrupted at step {step}; its state is in {state_path}")
     seconds = time.monotonic() - started
     summary.update(
@@ -758,14 +768,13 @@ def train(
     return summary
 
 
-def _should_stop(late: bool, interrupted: bool, distributed: bool) -> bool:
-    """Whether to stop now; under DDP, whether any rank would."""
-    stop = late or interrupted
-    if distributed:
-        flag = torch.tensor(float(stop))
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        stop = bool(flag)
-    return stop
+def _any_rank(late: bool, signalled: bool, distributed: bool) -> tuple[bool, bool]:
+    """Whether time is up and whether a signal came, on this rank or (under DDP) any."""
+    if not distributed:
+        return late, signalled
+    flags = torch.tensor([float(late), float(signalled)])
+    dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+    return bool(flags[0]), bool(flags[1])
 
 
 class _Interrupts:
@@ -782,7 +791,11 @@ class _Interrupts:
         self._before: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
-                self._before[signum] = signal.signal(signum, self._note)
+                before = signal.getsignal(signum)
+                # A signal the process ignores stays ignored; one handled outside Python
+                # (None) is left alone, as it could not be put back.
+                if before not in (signal.SIG_IGN, None):
+                    self._before[signum] = signal.signal(signum, self._note)
 
     def _note(self, signum: int, frame: Any) -> None:
         if not self.received:

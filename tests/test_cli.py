@@ -147,6 +147,7 @@ BAD_ARGUMENTS = {
     ),
     "negative seed": (["--seed", "-1"], "--seed: expected an integer >= 0, got -1"),
     "json a folder": (["--json", "/tmp"], "--json: /tmp is a folder; name the file to write in it"),
+    "split and files": (["--split", "train"], "--split and --files both choose the files"),
 }
 
 

@@ -140,6 +140,20 @@ def test_bad_arguments_raise(data_dir):
         evaluate("cv", data_dir=data_dir, episodes=[FILES[0], stem])
 
 
+def test_a_source_that_loads_afresh_each_time_plays_every_episode(data_dir, monkeypatch):
+    env = s2t_gym.PredictionEnv(data_dir=data_dir, files=FILES, stride=6)
+    source = env.unwrapped.source
+    cached = source.sample_episode
+
+    def afresh(rng, episode=None):  # a copy per call: the copies may share an address
+        windows = cached(rng, episode)
+        return windows[np.arange(windows.batch_size)]
+
+    monkeypatch.setattr(source, "sample_episode", afresh)
+    metrics = evaluate("cv", env, progress=False)
+    assert metrics.windows == sum(cached(None, name).batch_size for name in FILES)
+
+
 def test_a_run_missing_a_category_warns_that_wsade_is_nan(data_dir, caplog):
     with caplog.at_level("WARNING", logger="s2t_gym.evaluation"):
         metrics = evaluate("cv", data_dir=data_dir, files=FILES[1:2], max_windows=1, progress=False)

@@ -462,31 +462,72 @@ def test_a_run_is_never_overwritten_nor_resumed_onto_other_terms(
     torch.save(published, f"{out}.state.pt")  # a model where the state should be
     with pytest.raises(ValueError, match=r"m.pt.state.pt: not a training state \(no optimizer"):
         train("s2tnet", windows, held_out, out, longer, SMALL, resume=True, progress=False)
+    os.remove(f"{out}.state.pt")  # a model kept, its state cleaned up: nothing to resume
+    with pytest.raises(ValueError, match="m.pt: a model is there without its state m.pt.state"):
+        train("s2tnet", windows, held_out, out, longer, SMALL, resume=True, progress=False)
+    assert torch.equal(torch.load(out, weights_only=True)["model"]["embedding.weight"],
+                       published["model"]["embedding.weight"])  # fmt: skip
 
 
+def _signal_at(step: int, *signums: int):
+    """An ``update_average`` that sends this process ``signums`` after the 0-based ``step``
+    (the weight average is updated only where ``ema_decay`` is set)."""
+    average = s2t_gym.training.update_average
+
+    def update(ema, model, at, config):
+        average(ema, model, at, config)
+        if at == step:
+            for signum in signums:
+                os.kill(os.getpid(), signum)
+
+    return update
+
+
+@pytest.mark.parametrize("signums", [(signal.SIGINT,), (signal.SIGTERM, signal.SIGINT)])
 def test_an_interrupted_run_saves_its_step_and_resumes_as_an_unbroken_run(
-    tmp_path, windows, monkeypatch
+    tmp_path, windows, monkeypatch, signums
 ):
+    """A signal ends the step in progress; a second at once (torchrun relaying a terminal's
+    Ctrl-C) is the same interruption."""
     config = TrainConfig(steps=7, ema_decay=0.9, **{**FAST, "checkpoint_every": 100})
     train("s2tnet", windows, None, tmp_path / "a.pt", config, SMALL, progress=False)
     average = s2t_gym.training.update_average
-
-    def interrupt_at_step_3(ema, model, step, config):
-        average(ema, model, step, config)
-        if step == 2:  # 0-based: the third step, before the run's first save
-            os.kill(os.getpid(), signal.SIGINT)
-
-    monkeypatch.setattr(s2t_gym.training, "update_average", interrupt_at_step_3)
+    monkeypatch.setattr(s2t_gym.training, "update_average", _signal_at(2, *signums))
     out = tmp_path / "b.pt"
     with pytest.raises(KeyboardInterrupt, match="interrupted at step 3; its state is in"):
         train("s2tnet", windows, None, out, config, SMALL, progress=False)
     assert torch.load(f"{out}.state.pt", weights_only=True)["step"] == 3
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     monkeypatch.setattr(s2t_gym.training, "update_average", average)
     train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
     a, b = (torch.load(tmp_path / f"{n}.pt.state.pt", weights_only=True) for n in "ab")
     assert a["step"] == b["step"] == 7
     assert _weights_equal(a["model"], b["model"]) and _weights_equal(a["ema"], b["ema"])
+
+
+def test_a_second_signal_later_stops_at_once(tmp_path, windows, monkeypatch):
+    monkeypatch.setattr(s2t_gym.training._Interrupts, "RELAYED_SECONDS", 0.0)
+    monkeypatch.setattr(
+        s2t_gym.training, "update_average", _signal_at(2, signal.SIGINT, signal.SIGINT)
+    )
+    config = TrainConfig(steps=7, ema_decay=0.9, **{**FAST, "checkpoint_every": 100})
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        train("s2tnet", windows, None, tmp_path / "m.pt", config, SMALL, progress=False)
+    assert "state" not in str(stopped.value)  # raised in the step, nothing saved
+    assert not (tmp_path / "m.pt.state.pt").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_ignored_signal_stays_ignored(tmp_path, windows, monkeypatch):
+    monkeypatch.setattr(s2t_gym.training, "update_average", _signal_at(0, signal.SIGINT))
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a background job
+    try:
+        config = TrainConfig(steps=3, ema_decay=0.9, **FAST)
+        summary = train("s2tnet", windows, None, tmp_path / "m.pt", config, SMALL, progress=False)
+        assert summary["step"] == 3 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_files_both_trained_on_and_validated_on_are_refused(tmp_path, windows):
@@ -568,14 +609,21 @@ def test_only_learned_predictors_train(windows, tmp_path):
         train("cv", windows, None, tmp_path / "m.pt")
 
 
-def _ddp_rank(rank: int, port: int, folder: str, windows: SceneBatch) -> None:
+def _ddp_rank(
+    rank: int, port: int, folder: str, windows: SceneBatch, signalled_rank: int | None = None
+) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=2)
+    if rank == signalled_rank:
+        s2t_gym.training.update_average = _signal_at(1, signal.SIGTERM)
     try:
-        config = TrainConfig(steps=4, **FAST)
+        config = TrainConfig(steps=4, ema_decay=0.9, **FAST)  # the average's update signals
         summary = train("s2tnet", windows, None, f"{folder}/m.pt", config, SMALL, progress=False)
         torch.save(summary["model"].state_dict(), f"{folder}/rank{rank}.pt")
+    except KeyboardInterrupt as error:
+        with open(f"{folder}/rank{rank}.interrupted", "w") as note:
+            note.write(str(error))
     finally:
         dist.destroy_process_group()
 
@@ -594,6 +642,18 @@ def test_ddp_two_processes_end_with_identical_weights(tmp_path, windows):
     torch.manual_seed(0)
     assert not _weights_equal(zero, S2TNet(SMALL).state_dict())
     assert torch.load(tmp_path / "m.pt.state.pt", weights_only=True)["step"] == 4
+
+
+def test_ddp_a_signal_to_one_process_stops_both_at_one_step(tmp_path, windows):
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    args = (port, str(tmp_path), windows[np.arange(80)], 1)  # SIGTERM to rank 1 alone
+    mp.spawn(_ddp_rank, args=args, nprocs=2, join=True)
+    for rank in (0, 1):
+        note = (tmp_path / f"rank{rank}.interrupted").read_text()
+        assert note.startswith("interrupted at step 2; its state is in")
+    assert torch.load(tmp_path / "m.pt.state.pt", weights_only=True)["step"] == 2
 
 
 def test_cli_train_writes_a_checkpoint_that_evaluates(tmp_path, data_dir, capsys):
