@@ -3,8 +3,9 @@
 Every subcommand is an entry of ``COMMANDS``: a module and the names of two functions in it,
 ``add_arguments(parser)`` and ``run(args) -> exit code``. The module is imported only when its
 subcommand runs, so one subcommand's missing or broken module cannot break the others.
-User errors (bad arguments, bad data) are raised as ``ValueError`` or ``OSError`` by the
-library and reported here on one line.
+User errors (bad arguments, bad data, a user's class that does not fit) are raised as
+``ValueError``, ``TypeError``, ``RuntimeError`` or ``OSError`` by the library and reported
+here on one line, so that exit code 1 always means a failed gate.
 
 Exit codes: 0 success, 1 a ``--fail-above`` gate failed, 2 bad arguments or data.
 """
@@ -238,7 +239,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--source",
         default="apolloscape",
-        help="scene source: a registered name (apolloscape) or package.module:ConfigClass",
+        help="scene source: a registered name (apolloscape, highway) or package.module:ConfigClass",
     )
     parser.add_argument(
         "--episodes",
@@ -408,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     spec = COMMANDS[args.command]
     try:
         return getattr(importlib.import_module(spec.module), spec.run)(args)
-    except (ValueError, OSError) as error:
+    except (ValueError, TypeError, RuntimeError, OSError) as error:
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
         print(f"s2t-gym {args.command}: error: {message}", file=sys.stderr)
         return EXIT_USAGE

@@ -126,7 +126,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="WEIGHTS",
         help="start from the settings these weights were trained with (shipped weights' name, "
         "e.g. apolloscape or heldout, or a checkpoint file): training options, model config, "
-        "training files and global batch; options given here override them",
+        "training files and global batch; options given here override them, and they replace "
+        "the defaults in parentheses below",
     )
     # Options default to None so that a recipe can tell the ones given from the ones not.
     for field in dataclasses.fields(TrainConfig):

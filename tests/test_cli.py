@@ -135,6 +135,10 @@ def test_split_stride_and_checkpoint_choose_what_is_scored(data_dir: Path, tmp_p
 
 BAD_ARGUMENTS = {
     "unknown predictor": (["--predictor", "cvv"], "unknown predictor 'cvv'"),
+    "abstract predictor": (
+        ["--predictor", "s2t_gym.predictors.base:Predictor"],
+        "Predictor does not define predict_batch",
+    ),
     "missing file": (["--files", "result_0000_0_frame.txt"], "no such training sequence"),
     "bad stride": (["--stride", "0"], "--stride: expected a positive integer"),
     "bad max windows": (["--max-windows", "many"], "--max-windows: expected a positive integer"),

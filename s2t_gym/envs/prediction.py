@@ -110,7 +110,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     * ``config``: a config instance or dict; keyword options override it. An unknown name is
       an error suggesting the nearest valid one.
     * every source: ``max_agents=128`` (slots; a window with more agents is an error, never
-      truncated), ``position_limit=1000.0`` (m, the ``L`` above).
+      truncated), ``position_limit=1000.0`` (m, the ``L`` above; 2000.0 for highway traffic).
     * ApolloScape: ``data_dir=None`` (default ``$S2T_APOLLOSCAPE_DIR``), ``files=None``
       (names, stems or paths; default the split's), ``stride=1`` (frames between window
       starts), ``split="all"`` (the 53 training files) | ``"train"`` (the 45 outside

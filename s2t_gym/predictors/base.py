@@ -113,7 +113,8 @@ _REGISTRY: dict[str, type[Predictor]] = {}
 
 
 def register_predictor(name: str, predictor_class: type[Predictor]) -> type[Predictor]:
-    """Make ``predictor_class`` available as ``name`` to ``make_predictor`` and the CLI."""
+    """Make ``predictor_class`` available as ``name`` to ``make_predictor`` in this process
+    (the command line, a process of its own, takes ``package.module:Class``)."""
     if not (isinstance(predictor_class, type) and issubclass(predictor_class, Predictor)):
         raise TypeError(f"register_predictor: expected a Predictor subclass, got {predictor_class}")
     if inspect.isabstract(predictor_class):
