@@ -32,7 +32,12 @@ class Predictor(ABC):
     name: ClassVar[str] = ""
 
     def predict(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
-        """Predict the future of every agent slot of a (batched or single) observation."""
+        """Predict the future of every agent slot of a (batched or single) observation.
+
+        The forecast of an agent present at the last history frame (one that is scored or
+        submitted) must be finite, else this is a ValueError naming its index; the other
+        slots' non-finite values read 0.
+        """
         missing = [key for key in OBSERVATION_KEYS if key not in observation]
         if missing:
             raise KeyError(f"observation lacks {missing}; expected keys {OBSERVATION_KEYS}")
