@@ -17,6 +17,7 @@ the seed, the step and the rank, so a resumed run is the same as an uninterrupte
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import logging
@@ -25,6 +26,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +35,11 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
+
+try:
+    import fcntl
+except ImportError:  # Windows: runs are not locked there
+    fcntl = None  # type: ignore[assignment]
 
 from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.metrics import CATEGORY_TYPES, CATEGORY_WEIGHTS, DisplacementMetrics
@@ -502,6 +509,58 @@ def train(
     seconds spent by this call and by all the calls of the run (``train_seconds``, resumed
     ones included), and this process's trained ``model`` (the nn.Module).
     """
+    distributed = dist.is_available() and dist.is_initialized()
+    with _run_lock(Path(out), enabled=not distributed or dist.get_rank() == 0):
+        return _train(
+            predictor_name,
+            train_windows,
+            val_windows,
+            out,
+            config,
+            model_config,
+            resume,
+            minutes,
+            log_dir,
+            progress,
+            device,
+        )
+
+
+def _run_lock(out: Path, enabled: bool) -> contextlib.AbstractContextManager[None]:
+    """Hold ``.<out>.lock`` for the run: a second run on the same ``out`` is refused rather
+    than writing over this one's files (the lock ends with the process that holds it)."""
+    if not enabled or fcntl is None:
+        return contextlib.nullcontext()
+    return _held_lock(out)
+
+
+@contextlib.contextmanager
+def _held_lock(out: Path) -> Iterator[None]:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_name(f".{out.name}.lock"), "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(
+                f"{out}: another run is training into it now; wait for it to end or choose "
+                "another --out"
+            ) from None
+        yield
+
+
+def _train(
+    predictor_name: str,
+    train_windows: SceneBatch,
+    val_windows: SceneBatch | None,
+    out: str | os.PathLike[str],
+    config: TrainConfig | None,
+    model_config: Any,
+    resume: bool,
+    minutes: float | None,
+    log_dir: str | os.PathLike[str] | None,
+    progress: bool,
+    device: str | torch.device,
+) -> dict[str, Any]:
     config = config or TrainConfig()
     cls = predictor_class(predictor_name)
     if not (isinstance(cls, type) and issubclass(cls, LearnedPredictor)):

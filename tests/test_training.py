@@ -519,6 +519,19 @@ def test_a_second_signal_later_stops_at_once(tmp_path, windows, monkeypatch):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_a_second_run_on_the_same_out_is_refused_while_the_first_trains(tmp_path, windows):
+    import fcntl
+
+    out = tmp_path / "m.pt"
+    config = TrainConfig(steps=2, **FAST)
+    with open(tmp_path / ".m.pt.lock", "w") as held:  # as the first run holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ValueError, match="m.pt: another run is training into it now"):
+            train("s2tnet", windows, None, out, config, SMALL, progress=False)
+    assert not out.exists()
+    assert train("s2tnet", windows, None, out, config, SMALL, progress=False)["step"] == 2
+
+
 def test_an_ignored_signal_stays_ignored(tmp_path, windows, monkeypatch):
     monkeypatch.setattr(s2t_gym.training, "update_average", _signal_at(0, signal.SIGINT))
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a background job
