@@ -545,6 +545,12 @@ def _held_lock(out: Path) -> Iterator[None]:
                 f"{out}: another run is training into it now; wait for it to end or choose "
                 "another --out"
             ) from None
+        # Half-written checkpoints of a run killed mid-write: no one else writes them now.
+        left = list(out.parent.glob(f".{out.name}.*.tmp"))
+        for temporary in left:
+            temporary.unlink(missing_ok=True)
+        if left:
+            logger.info("removed %d temporary file(s) a killed run left beside %s", len(left), out)
         yield
 
 

@@ -519,7 +519,7 @@ def test_a_second_signal_later_stops_at_once(tmp_path, windows, monkeypatch):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def test_a_second_run_on_the_same_out_is_refused_while_the_first_trains(tmp_path, windows):
+def test_a_run_locks_its_out_and_clears_what_a_killed_write_left(tmp_path, windows):
     import fcntl
 
     out = tmp_path / "m.pt"
@@ -529,7 +529,11 @@ def test_a_second_run_on_the_same_out_is_refused_while_the_first_trains(tmp_path
         with pytest.raises(ValueError, match="m.pt: another run is training into it now"):
             train("s2tnet", windows, None, out, config, SMALL, progress=False)
     assert not out.exists()
+    killed = [tmp_path / ".m.pt.state.pt.x1.tmp", tmp_path / ".m.pt.x2.tmp"]  # mid-write
+    for path in killed:
+        path.write_bytes(b"half a checkpoint")
     assert train("s2tnet", windows, None, out, config, SMALL, progress=False)["step"] == 2
+    assert not any(path.exists() for path in killed)
 
 
 def test_an_ignored_signal_stays_ignored(tmp_path, windows, monkeypatch):
