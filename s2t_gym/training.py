@@ -526,16 +526,13 @@ def train(
         )
 
 
-def _run_lock(out: Path, enabled: bool) -> contextlib.AbstractContextManager[None]:
+@contextlib.contextmanager
+def _run_lock(out: Path, enabled: bool) -> Iterator[None]:
     """Hold ``.<out>.lock`` for the run: a second run on the same ``out`` is refused rather
     than writing over this one's files (the lock ends with the process that holds it)."""
     if not enabled or fcntl is None:
-        return contextlib.nullcontext()
-    return _held_lock(out)
-
-
-@contextlib.contextmanager
-def _held_lock(out: Path) -> Iterator[None]:
+        yield
+        return
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_name(f".{out.name}.lock"), "w") as handle:
         try:
@@ -676,7 +673,7 @@ def _train(
     else:
         trained = model
     data = WindowSet(train_windows)
-    validation = WindowSet(val_windows) if val_windows is not None and len(val_windows) else None
+    validation = WindowSet(val_windows) if validated else None
     weights = category_weights(data.windows).to(device) if config.category_weights else None
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:

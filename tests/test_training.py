@@ -519,6 +519,22 @@ def test_a_second_signal_later_stops_at_once(tmp_path, windows, monkeypatch):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_a_resumed_log_drops_what_a_killed_call_logged_past_its_state(tmp_path, windows):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, logs = tmp_path / "m.pt", tmp_path / "logs"
+    state = tmp_path / "m.pt.state.pt"
+    first, whole = TrainConfig(steps=2, **FAST), TrainConfig(steps=4, **FAST)
+    train("s2tnet", windows, None, out, first, SMALL, log_dir=logs, progress=False)
+    at_step_2 = state.read_bytes()
+    train("s2tnet", windows, None, out, whole, SMALL, resume=True, log_dir=logs, progress=False)
+    state.write_bytes(at_step_2)  # as if killed after logging steps 3 and 4, before saving
+    train("s2tnet", windows, None, out, whole, SMALL, resume=True, log_dir=logs, progress=False)
+    events = EventAccumulator(str(logs))
+    events.Reload()
+    assert [event.step for event in events.Scalars("train/loss")] == [1, 2, 3, 4]
+
+
 def test_a_run_locks_its_out_and_clears_what_a_killed_write_left(tmp_path, windows):
     import fcntl
 
