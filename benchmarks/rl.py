@@ -98,9 +98,12 @@ def train_and_evaluate(
     features: str, seed: int, timesteps: int, episodes: int, ppo: dict[str, Any]
 ) -> dict:
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     env = make_env(features)
     model = PPO("MultiInputPolicy", env, seed=seed, device="cpu", verbose=0, **ppo)
+    # SB3's own logger would leave an empty SB3-<time> folder in the temp dir per run.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     start = time.perf_counter()
     model.learn(total_timesteps=timesteps)
     train_s = time.perf_counter() - start

@@ -770,7 +770,12 @@ def _train(
             if ema is not None:
                 update_average(ema, model, step, config)
             step += 1
-            loss_value = float(loss.detach())
+            # Checked after a step, so that every call trains at least one and never publishes
+            # weights it did not train; under DDP every rank stops at the same step.
+            late = minutes is not None and time.monotonic() - started > 60 * minutes
+            late, signalled, loss_value = _across_ranks(
+                late, interrupted.received, float(loss.detach()), distributed, device
+            )
             if writer is not None:
                 writer.add_scalar("train/loss", loss_value, step)
                 writer.add_scalar("train/lr", noam_rate(step - 1, config, d_model), step)
@@ -790,13 +795,8 @@ def _train(
                     val_WSADE=f"{best.get(SELECTION_KEY, best['WSADE']):.3f}" if best else "-",
                     refresh=False,  # redraws follow the bar's mininterval, not every step
                 )
-            # Checked after a step, so that every call trains at least one and never publishes
-            # weights it did not train; under DDP every rank stops at the same step.
-            if step < config.steps:
-                late = minutes is not None and time.monotonic() - started > 60 * minutes
-                late, signalled = _any_rank(late, interrupted.received, distributed)
-                if late or signalled:
-                    break
+            if late or signalled:
+                break
     finally:
         interrupted.restore()
     stopped = step < config.steps
@@ -830,13 +830,18 @@ def _train(
     return summary
 
 
-def _any_rank(late: bool, signalled: bool, distributed: bool) -> tuple[bool, bool]:
-    """Whether time is up and whether a signal came, on this rank or (under DDP) any."""
+def _across_ranks(
+    late: bool, signalled: bool, loss: float, distributed: bool, device: torch.device
+) -> tuple[bool, bool, float]:
+    """Whether time is up and whether a signal came, on this rank or (under DDP) any; and the
+    step's loss, averaged over the ranks."""
     if not distributed:
-        return late, signalled
-    flags = torch.tensor([float(late), float(signalled)])
-    dist.all_reduce(flags, op=dist.ReduceOp.MAX)
-    return bool(flags[0]), bool(flags[1])
+        return late, signalled, loss
+    world = dist.get_world_size()
+    # On the training device: nccl reduces GPU tensors only.
+    totals = torch.tensor([float(late), float(signalled), loss], dtype=torch.float64, device=device)
+    dist.all_reduce(totals)
+    return bool(totals[0]), bool(totals[1]), float(totals[2]) / world
 
 
 class _Interrupts:

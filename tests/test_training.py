@@ -650,10 +650,29 @@ def _ddp_rank(
     dist.init_process_group("gloo", rank=rank, world_size=2)
     if rank == signalled_rank:
         s2t_gym.training.update_average = _signal_at(1, signal.SIGTERM)
+    losses = []
+    step = s2t_gym.training.optimizer_step
+
+    def recorded_step(*args):
+        loss = step(*args)
+        losses.append(float(loss))
+        return loss
+
+    s2t_gym.training.optimizer_step = recorded_step
     try:
         config = TrainConfig(steps=4, ema_decay=0.9, **FAST)  # the average's update signals
-        summary = train("s2tnet", windows, None, f"{folder}/m.pt", config, SMALL, progress=False)
+        summary = train(
+            "s2tnet",
+            windows,
+            None,
+            f"{folder}/m.pt",
+            config,
+            SMALL,
+            log_dir=f"{folder}/logs",
+            progress=False,
+        )
         torch.save(summary["model"].state_dict(), f"{folder}/rank{rank}.pt")
+        torch.save(losses, f"{folder}/rank{rank}.losses.pt")
     except KeyboardInterrupt as error:
         with open(f"{folder}/rank{rank}.interrupted", "w") as note:
             note.write(str(error))
@@ -675,6 +694,15 @@ def test_ddp_two_processes_end_with_identical_weights(tmp_path, windows):
     torch.manual_seed(0)
     assert not _weights_equal(zero, S2TNet(SMALL).state_dict())
     assert torch.load(tmp_path / "m.pt.state.pt", weights_only=True)["step"] == 4
+    # The logged loss is the mean of the two processes' batches, not rank 0's alone.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "logs"))
+    events.Reload()
+    logged = [event.value for event in events.Scalars("train/loss")]
+    each = [torch.load(tmp_path / f"rank{r}.losses.pt") for r in (0, 1)]
+    assert each[0] != each[1]
+    assert logged == pytest.approx([(a + b) / 2 for a, b in zip(*each, strict=True)], rel=1e-6)
 
 
 def test_ddp_a_signal_to_one_process_stops_both_at_one_step(tmp_path, windows):
