@@ -18,7 +18,12 @@ def replace_atomically(path: str | os.PathLike[str], write: Callable[[Path], Non
     folder = path.parent
     if not folder.is_dir():
         raise FileNotFoundError(f"{path}: the folder {folder} does not exist")
-    handle, temporary = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        handle, temporary = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as error:
+        # Name the file asked for, not the temporary one it would have been written through.
+        message = f"{path}: cannot write in {folder} ({error.strerror})"
+        raise type(error)(error.errno, message) from error
     os.close(handle)
     try:
         write(Path(temporary))

@@ -5,9 +5,11 @@ Every subcommand is an entry of ``COMMANDS``: a module and the names of two func
 subcommand runs, so one subcommand's missing or broken module cannot break the others.
 User errors (bad arguments, bad data, a user's class that does not fit) are raised as
 ``ValueError``, ``TypeError``, ``RuntimeError`` or ``OSError`` by the library and reported
-here on one line, so that exit code 1 always means a failed gate.
+here on one line; any other error (a bug, in a user's class or here) keeps its traceback and
+exits with 3, so that exit code 1 always means a failed gate.
 
-Exit codes: 0 success, 1 a ``--fail-above`` gate failed, 2 bad arguments or data.
+Exit codes: 0 success, 1 a ``--fail-above`` gate failed, 2 bad arguments or data, 3 an
+unexpected error, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -18,18 +20,20 @@ import json
 import math
 import os
 import sys
+import traceback
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from s2t_gym.atomic import write_text_atomic
+from s2t_gym.data.scenes import WINDOW_STEPS
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
 
 if TYPE_CHECKING:
     from s2t_gym.predictors.base import Predictor
 
-EXIT_OK, EXIT_GATE_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_GATE_FAILED, EXIT_USAGE, EXIT_UNEXPECTED = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -154,6 +158,8 @@ def output_file(text: str) -> str:
         raise argparse.ArgumentTypeError(f"the folder {folder} of {text} does not exist")
     if Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"{text} is a folder; name the file to write in it")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text}: cannot write in {folder}")
     return text
 
 
@@ -212,6 +218,7 @@ def _integer_at_least(minimum: int, expected: str) -> Callable[[str], int]:
 
 positive_int = _integer_at_least(1, "a positive integer")
 nonnegative_int = _integer_at_least(0, "an integer >= 0")
+window_frames = _integer_at_least(WINDOW_STEPS, f"an integer >= {WINDOW_STEPS} (one window)")
 
 
 def finite_float(text: str) -> float:
@@ -261,10 +268,24 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--max-frames",
+        type=window_frames,
+        default=None,
+        metavar="N",
+        help=f"for --source highway: frames simulated per episode (at least {WINDOW_STEPS})",
+    )
+    parser.add_argument(
+        "--max-agents",
         type=positive_int,
         default=None,
         metavar="N",
-        help="for --source highway: frames simulated per episode",
+        help="agent slots of a window (128); a window with more is an error",
+    )
+    parser.add_argument(
+        "--position-limit",
+        type=positive_float,
+        default=None,
+        metavar="M",
+        help="bound (m) on |x| and |y| about a window's centre (1000)",
     )
     parser.add_argument(
         "--max-windows",
@@ -306,6 +327,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         "split": args.split,
         "scenario": args.scenario,
         "max_frames": args.max_frames,
+        "max_agents": args.max_agents,
+        "position_limit": args.position_limit,
     }
     options = {key: value for key, value in given.items() if value is not None}
     metrics = evaluate(
@@ -416,6 +439,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as error:
         print(f"s2t-gym {args.command}: {error or 'interrupted'}", file=sys.stderr)
         return 130
+    except Exception as error:
+        traceback.print_exc()
+        print(f"s2t-gym {args.command}: unexpected {type(error).__name__}", file=sys.stderr)
+        return EXIT_UNEXPECTED
 
 
 if __name__ == "__main__":

@@ -79,8 +79,8 @@ def evaluate(
         The run's accumulator: ``.result()`` gives WSADE, ADEv, ... and counts.
     """
     if max_windows is not None:
-        check_int("evaluate", "max_windows", max_windows, 1)
-    check_int("evaluate", "batch_size", batch_size, 1)
+        max_windows = check_int("evaluate", "max_windows", max_windows, 1)
+    batch_size = check_int("evaluate", "batch_size", batch_size, 1)
     if metrics is not None and not isinstance(metrics, DisplacementMetrics):
         raise TypeError(
             f"evaluate: metrics must be a DisplacementMetrics, got {type(metrics).__name__}"
@@ -101,6 +101,11 @@ def evaluate(
     try:
         if isinstance(predictor, str):
             predictor = make_predictor(predictor, traffic=base.source.name)
+        if not isinstance(predictor, Predictor):
+            made = "; pass an instance of it" if isinstance(predictor, type) else ""
+            raise TypeError(
+                f"evaluate: expected a Predictor or a predictor's name, got {predictor!r}{made}"
+            )
         if isinstance(base.source, HighwaySource):
             warn_if_not_trained_on(predictor, base.source.config.scenario)
         plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)

@@ -7,14 +7,15 @@ Episode ``k`` is simulated from ``reset(seed=--seed + k)`` and written to
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
-from s2t_gym.cli import nonnegative_int, positive_int
+from s2t_gym.cli import nonnegative_int, positive_int, window_frames
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
     SCENARIOS,
-    check_scenario,
+    check_ego_actions,
     highway_config,
     record_episodes,
     write_sequence,
@@ -38,7 +39,7 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="folder for the sequence files")
     parser.add_argument(
         "--max-frames",
-        type=positive_int,
+        type=window_frames,
         default=None,
         metavar="N",
         help=f"stop an episode after N frames (at least {WINDOW_STEPS} for one window)",
@@ -62,12 +63,14 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
 def run_record(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-    check_scenario(args.scenario)
+    check_ego_actions(args.scenario)
     highway_config(args.simulation_frequency)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise PermissionError(f"--out {out}: cannot write in it")
     episodes = record_episodes(
         args.scenario,
         args.episodes,

@@ -23,6 +23,7 @@ import dataclasses
 import logging
 import math
 import os
+import re
 import signal
 import threading
 import time
@@ -543,7 +544,9 @@ def _run_lock(out: Path, enabled: bool) -> Iterator[None]:
                 "another --out"
             ) from None
         # Half-written checkpoints of a run killed mid-write: no one else writes them now.
-        left = list(out.parent.glob(f".{out.name}.*.tmp"))
+        # ``replace_atomically`` names them .<name>.<random>.tmp; other files' are left alone.
+        written = re.compile(rf"\.{re.escape(out.name)}(\.state\.pt)?\.[^.]+\.tmp")
+        left = [p for p in out.parent.glob(f".{out.name}.*.tmp") if written.fullmatch(p.name)]
         for temporary in left:
             temporary.unlink(missing_ok=True)
         if left:
@@ -592,10 +595,16 @@ def _train(
             "(resume=True) to continue that run, or choose another --out"
         )
     if resume and out.exists() and not state_path.exists():
-        raise ValueError(
-            f"{out}: a model is there without its state {state_path.name}, so there is no run "
-            "to resume and a new one would overwrite it; choose another --out"
-        )
+        if _published_by(out, cls.name, model_config, config, train_files):
+            # Killed before its first state was saved: it starts afresh and writes them again.
+            logger.warning(
+                "%s: this run's weights from before its first state; starting afresh", out
+            )
+        else:
+            raise ValueError(
+                f"{out}: a model is there without its state {state_path.name}, so there is no "
+                "run to resume and a new one would overwrite it; choose another --out"
+            )
     device = torch.device(device)
     torch.manual_seed(config.seed)
     model = cls.model_class(model_config).to(device)
@@ -678,6 +687,12 @@ def _train(
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
         raise ValueError(f"{data.size} training windows are too few for {world} x batch size")
+    if data.size < config.batch_size and rank == 0:
+        logger.warning(
+            "batch size %d is more than the %d training windows: each step trains on all of them",
+            config.batch_size,
+            data.size,
+        )
     # A resumed run's log drops what a killed call logged after its last saved step.
     writer = _writer(log_dir, step) if rank == 0 and log_dir is not None else None
     bar = _progress(step, config.steps, enabled=progress and rank == 0)
@@ -828,6 +843,22 @@ def _train(
         model=model,
     )
     return summary
+
+
+def _published_by(
+    out: Path, predictor: str, model_config: Any, config: TrainConfig, train_files: list[str]
+) -> bool:
+    """Whether ``out`` holds weights that a run of exactly these settings published."""
+    try:
+        checkpoint = load_checkpoint_file(out)
+    except ValueError:
+        return False
+    return (
+        checkpoint.get("predictor") == predictor
+        and checkpoint.get("config") == dataclasses.asdict(model_config)
+        and checkpoint.get("train_config") == dataclasses.asdict(config)
+        and checkpoint.get("train_files") == train_files
+    )
 
 
 def _across_ranks(

@@ -74,11 +74,12 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
 
     Each step (one 0.5 s frame; checked on the simulator's own clock, see
     ``s2t_gym.data.highway``) the wrapper records every vehicle on the road with a stable
-    id. The scene of the last 6 frames, centred on the ego, goes to the predictor in one
-    batched call over all vehicles (the ego included, as context); a vehicle seen for fewer
-    than 6 frames has a partial history mask, as in ApolloScape. At reset every vehicle has
-    been seen in one frame, so constant velocity forecasts it standing still; the forecasts
-    move from the first step on.
+    id. The scene of the last 6 frames goes to the predictor in one batched call over all
+    vehicles (the ego included, as context), centred as the data sources centre a scene (on
+    the mean position of the vehicles on the road now); a vehicle seen for fewer than 6
+    frames has a partial history mask, as in ApolloScape. At reset every vehicle has been
+    seen in one frame, so constant velocity forecasts it standing still; the forecasts move
+    from the first step on.
 
     ## Online scoring
 
@@ -265,22 +266,25 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._frame += 1
         self._frames.append((ids, state, category))
         ego = next(i for i, v in enumerate(vehicles) if v is base.vehicle)
-        offset = state[ego, :2].copy()
-        heading = state[ego, 4]
+        ego_xy, heading = state[ego, :2], state[ego, 4]
 
-        history, mask = self._history(ids, offset)  # (M, 6, 6), (M, 6)
+        # The learned predictors were trained on scenes centred this way; they are not
+        # invariant to where the origin lies.
+        centre = state[:, :2].mean(axis=0)
+        history, mask = self._history(ids, centre)  # (M, 6, 6), (M, 6)
         local = self.predictor.predict(
             {"history": history[None], "history_mask": mask[None], "category": category[None]}
-        )[0]  # (M, 6, 2), centred on the ego
+        )[0]  # (M, 6, 2), centred
+        predicted = local.astype(np.float64) + centre  # (M, 6, 2) global
         if self.score_online:
             others = np.arange(len(ids)) != ego
-            self._pending.append((self._frame, ids[others], local[others] + offset))
+            self._pending.append((self._frame, ids[others], predicted[others]))
             info = info | self._score_due()
 
         cos, sin = math.cos(heading), math.sin(heading)
-        rotation = np.array([[cos, -sin], [sin, cos]], np.float32)  # columns: ego x, ego y
-        ego_future = local @ rotation  # (M, 6, 2) in the ego frame
-        distance = np.linalg.norm(state[:, :2] - offset, axis=1)
+        rotation = np.array([[cos, -sin], [sin, cos]])  # columns: ego x, ego y
+        ego_future = ((predicted - ego_xy) @ rotation).astype(np.float32)  # (M, 6, 2) ego frame
+        distance = np.linalg.norm(state[:, :2] - ego_xy, axis=1)
         distance[ego] = np.inf
         nearest = np.argsort(distance, kind="stable")[: self.num_vehicles]
         nearest = nearest[distance[nearest] <= self.max_distance]
@@ -294,9 +298,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._row_ids = np.full(self.num_vehicles, -1, np.int64)
         self._row_ids[:k] = ids[nearest]
         # Current positions then predicted ones, global: (k, 7, 2), for render().
-        self._drawn = np.concatenate(
-            [state[nearest, None, :2], local[nearest].astype(np.float64) + offset], axis=1
-        )
+        self._drawn = np.concatenate([state[nearest, None, :2], predicted[nearest]], axis=1)
         features = {
             OBSERVATION_KEY: self._observation_feature(observation),
             FUTURE_KEY: future,
@@ -304,14 +306,15 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         }
         return features, info | {"predicted_vehicle_id": self._row_ids.copy()}
 
-    def _history(self, ids: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(M, 6, 6) float32 features and (M, 6) bool mask of the current vehicles."""
+    def _history(self, ids: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 6, 6) float32 features and (M, 6) bool mask of the current vehicles, their
+        positions relative to ``centre``."""
         history = np.zeros((ids.size, HISTORY_STEPS, NUM_FEATURES), np.float32)
         mask = np.zeros((ids.size, HISTORY_STEPS), bool)
         first = HISTORY_STEPS - len(self._frames)
         for t, (frame_ids, state, category) in enumerate(self._frames, start=first):
             row, found = _lookup(frame_ids, ids)
-            history[found, t, :2] = state[row[found], :2] - offset
+            history[found, t, :2] = state[row[found], :2] - centre
             history[found, t, 2:5] = state[row[found], 2:5]
             history[found, t, 5] = category[row[found]]
             mask[found, t] = True

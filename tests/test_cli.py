@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -152,6 +153,8 @@ BAD_ARGUMENTS = {
     "negative seed": (["--seed", "-1"], "--seed: expected an integer >= 0, got -1"),
     "json a folder": (["--json", "/tmp"], "--json: /tmp is a folder; name the file to write in it"),
     "split and files": (["--split", "train"], "--split and --files both choose the files"),
+    "too few agent slots": (["--max-agents", "5"], "or more (s2t-gym: --max-agents)"),
+    "too tight a bound": (["--position-limit", "1"], "(raise position_limit; s2t-gym: --posi"),
 }
 
 
@@ -385,3 +388,65 @@ def test_forecasts_that_are_not_finite_are_one_line_and_write_nothing(
     assert main(args) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and f"episode '{SLICE}', windows 0 to 24: FirstSlot" in lines[0]
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(
+    data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    # As for a read-only folder (permission bits alone do not stop root, who may run this).
+    writable = os.access
+    monkeypatch.setattr(
+        os, "access", lambda path, mode: Path(path) != tmp_path and writable(path, mode)
+    )
+    with pytest.raises(SystemExit) as error:
+        main(evaluate_args(data_dir) + ["--json", str(tmp_path / "scores.json")])
+    assert error.value.code == 2
+    assert (
+        f"--json: {tmp_path / 'scores.json'}: cannot write in {tmp_path}" in capsys.readouterr().err
+    )
+    assert main(["record", "--episodes", "1", "--max-frames", "12", "--out", str(tmp_path)]) == 2
+    assert f"--out {tmp_path}: cannot write in it" in capsys.readouterr().err
+    monkeypatch.undo()
+
+    def refused(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refused)  # the folder turned read-only later
+    with pytest.raises(
+        PermissionError, match=rf"{tmp_path / 'x.json'}: cannot write in {tmp_path} \(Perm"
+    ):
+        write_json_atomic(tmp_path / "x.json", {})
+
+
+def test_a_recording_too_short_for_a_window_is_refused(tmp_path: Path, capsys) -> None:
+    with pytest.raises(SystemExit) as error:
+        main(["record", "--episodes", "1", "--max-frames", "5", "--out", str(tmp_path)])
+    assert error.value.code == 2
+    assert "--max-frames: expected an integer >= 12 (one window), got 5" in capsys.readouterr().err
+
+
+def test_a_crash_in_a_users_predictor_exits_3_with_its_traceback(
+    data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    (tmp_path / "cli_broken_predictor.py").write_text(
+        textwrap.dedent(
+            """
+            from s2t_gym.predictors import Predictor
+
+            class Broken(Predictor):
+                def predict_batch(self, history, history_mask, category):
+                    return [][1]
+            """
+        )
+    )
+    args = evaluate_args(data_dir, "--fail-above", "9")
+    args[args.index("cv")] = "cli_broken_predictor:Broken"
+    monkeypatch.chdir(tmp_path)  # beside the module, which is not on Python's path yet
+    assert main(args) == 2
+    assert "cli_broken_predictor is in the current folder, which is not on Python's path: run " \
+        "with PYTHONPATH=." in capsys.readouterr().err  # fmt: skip
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert main(args) == 3  # not 1, a failed gate
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "return [][1]" in err
+    assert err.strip().splitlines()[-1] == "s2t-gym evaluate: unexpected IndexError"

@@ -203,6 +203,15 @@ def test_resolve_data_dir(data_dir: Path, monkeypatch: pytest.MonkeyPatch, tmp_p
         resolve_data_dir()
     with pytest.raises(FileNotFoundError, match="no such training sequence"):
         select_files(data_dir, ["result_0000_0_frame.txt"])
+    with pytest.raises(FileNotFoundError, match=rf"^{tmp_path}: a folder; name the sequence files"):
+        select_files(data_dir, [str(tmp_path)])
+    # Without a folder, a file of one's own that is not there is what is named.
+    own = tmp_path / "own.txt"
+    own.write_text("")
+    with pytest.raises(FileNotFoundError, match=r"^gone.txt: no such file; a training sequence's"):
+        select_files(None, [str(own), "gone.txt"])
+    with pytest.raises(FileNotFoundError, match=rf"^{tmp_path}: a folder; name the sequence files"):
+        select_files(None, [str(tmp_path)])
     name = VALIDATION_FILES[0]
     twice = [name, str(data_dir / "prediction_train" / name)]
     with pytest.raises(ValueError, match=rf"{twice[1]}: the file '{name}' is named already"):

@@ -156,9 +156,11 @@ def test_positions_beyond_the_limit_are_an_error(data_dir):
             r"split: expected one of all, train, validation, test, got "
             r"'tset' \(did you mean 'test'\?\)",
         ),
+        ({"split": "val"}, ValueError, r"got 'val' \(did you mean 'validation'\?\)"),
         ({"stride": 0}, ValueError, r"stride: expected an int >= 1, got 0"),
         ({"stride": 1.5}, TypeError, r"stride: expected an int, got 1.5"),
         ({"max_agents": True}, TypeError, r"max_agents: expected an int, got True"),
+        ({"stride": np.True_}, TypeError, r"stride: expected an int, got np.True_"),
         ({"position_limit": float("inf")}, ValueError, r"position_limit: expected a finite"),
         ({"files": SPARSE}, TypeError, r"files: expected a list of file names"),
         ({"files": []}, ValueError, r"files: got an empty list"),
@@ -180,6 +182,8 @@ def test_config_from_instance_dict_and_keywords(data_dir):
     assert (layered.stride, layered.files, layered.max_agents) == (5, (SPARSE,), 128)
     env = PredictionEnv(config={"data_dir": data_dir, "files": [SPARSE]}, stride=31)
     assert env.config.stride == 31 and env.reset(seed=0)[1]["num_windows"] == 2
+    swept = ApolloScapeConfig(data_dir=data_dir, stride=np.arange(3, 4)[0], max_agents=np.int32(64))
+    assert (swept.stride, swept.max_agents) == (3, 64) and type(swept.stride) is int
     with pytest.raises(ValueError, match="did you mean 'stride'"):
         PredictionEnv(config={"data_dir": data_dir, "strde": 2})
     with pytest.raises(ValueError, match=r"render_mode: expected None or one of \['rgb_array'\]"):
@@ -225,6 +229,7 @@ def test_test_split_walks_the_test_blocks_without_ground_truth(data_dir):
             s2t_gym.make_predictor("cv").predict(observation)
         )
         assert reward == 0.0 and info["count_ADEv"] == 0 and info["ADEv"] is None
+        assert str(reward) == "0.0"  # not -0.0
     # The frames to predict follow the history block.
     np.testing.assert_array_equal(np.diff(info["frame_id"]), np.ones(11))
 

@@ -14,6 +14,7 @@ import s2t_gym
 from s2t_gym.data import load_windows, select_files
 from s2t_gym.evaluation import evaluate
 from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.predictors import ConstantVelocity
 
 FILES = ["result_9048_1_frame.txt", "result_9049_4_frame.txt", "result_9050_2_frame.txt"]
 
@@ -127,6 +128,8 @@ def test_bad_arguments_raise(data_dir):
         evaluate("cv", data_dir=data_dir, max_windows=0)
     with pytest.raises(ValueError, match="unknown predictor 'cvv'"):
         evaluate("cvv", data_dir=data_dir)
+    with pytest.raises(TypeError, match="got <class .*ConstantVelocity'>; pass an instance of it"):
+        evaluate(ConstantVelocity, data_dir=data_dir)
     with pytest.raises(ValueError, match="did you mean 'stride'"):
         evaluate("cv", data_dir=data_dir, strides=2)
     with pytest.raises(TypeError, match="episodes must be a list of names"):

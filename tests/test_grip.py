@@ -271,7 +271,10 @@ def test_checkpoint_round_trip(tmp_path: Path, scenes: SceneBatch, variant: str)
     np.testing.assert_array_equal(
         loaded.predict(scenes.observation()), predictor.predict(scenes.observation())
     )
-    with pytest.raises(ValueError, match="do not fit"):
+    # One line that names a tensor (the CLI shows an error's first line), not torch's heading.
+    fits = r"^checkpoint: weights do not fit grip's model: "
+    tensor = r"(size mismatch for|Unexpected key\(s\) in state_dict:) [^\n]+ \(and \d+ more\)$"
+    with pytest.raises(ValueError, match=fits + tensor):
         GripPredictor.from_checkpoint({**predictor.checkpoint(), "config": {}})
 
 

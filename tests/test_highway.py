@@ -15,6 +15,7 @@ from s2t_gym.data.highway import (
     SimulatorClock,
     SimulatorClockError,
     VehicleTracker,
+    check_ego_actions,
     check_scenario,
     format_sequence,
     highway_config,
@@ -80,6 +81,15 @@ def test_unknown_scenario_suggests_a_name() -> None:
         check_scenario("highway-fats-v0")
     with pytest.raises(ValueError, match="expected a highway-env id"):
         check_scenario("CartPole-v1")
+
+
+def test_an_ego_that_takes_no_meta_actions_is_a_clear_error() -> None:
+    assert [check_ego_actions(scenario) for scenario in SCENARIOS] == list(SCENARIOS)
+    with pytest.raises(ValueError, match="'parking-v0': its ego takes ContinuousAction"):
+        check_ego_actions("parking-v0")
+    # A scenario made to steer fails at its first step, naming the config that would do.
+    with pytest.raises(ValueError, match="ego takes ContinuousAction; configure 'action'"):
+        record_episode("highway-fast-v0", 0, config={"action": {"type": "ContinuousAction"}})
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)

@@ -94,6 +94,9 @@ def test_unknown_options_and_bad_values_are_clear_errors() -> None:
         gym.make(ENV_ID, scenario="merge-v9")
     with pytest.raises(ValueError, match="max_frames: expected an int >= 12"):
         gym.make(ENV_ID, max_frames=5)
+    # The recorded ego chooses highway-env's meta-actions; racetrack's ego steers.
+    with pytest.raises(ValueError, match="'racetrack-v0': its ego takes ContinuousAction"):
+        gym.make(ENV_ID, scenario="racetrack-v0")
     with pytest.raises(ValueError, match="ego_policy"):
         gym.make(ENV_ID, ego_policy="fast")
     env = gym.make(ENV_ID, **SMALL)
@@ -148,6 +151,8 @@ def test_record_command_writes_identical_files_that_load_back(
 def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:
     assert main(["record", "--scenario", "highway-fats-v0", "--out", str(tmp_path)]) == 2
     assert "Did you mean 'highway-fast-v0'" in capsys.readouterr().err
+    assert main(["record", "--scenario", "racetrack-v0", "--out", str(tmp_path)]) == 2
+    assert "its ego takes ContinuousAction" in capsys.readouterr().err
     code = main(["record", "--simulation-frequency", "5", "--out", str(tmp_path)])
     assert code == 2 and "positive multiple of 2" in capsys.readouterr().err
     (tmp_path / "file").write_text("")

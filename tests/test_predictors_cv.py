@@ -110,6 +110,29 @@ def test_bad_observations_are_clear_errors() -> None:
         ConstantVelocity().predict({**obs, "history": broken})
 
 
+@pytest.mark.parametrize("name", ["cv", "grip", "s2tnet"])
+def test_categories_and_masks_outside_their_values_are_clear_errors(name: str) -> None:
+    obs = observation([(line((0.0, 0.0), (1.0, 0.0)), np.ones(6, bool))] * 2)
+    predictor = make_predictor(name, "highway" if name != "cv" else None)
+    # Each would index past an embedding, or be truncated to another category, silently.
+    for key, value, shown in (
+        ("category", np.array([1, 9]), r"'category'\]: the value 9 at index \(1,\)"),
+        ("category", np.array([1.7, 1.0]), r"'category'\]: the value 1.7 at index \(0,\)"),
+        ("history_mask", obs["history_mask"] * 0.5, r"the value 0.5 at index \(0, 0\) is not"),
+    ):
+        with pytest.raises(ValueError, match=shown):
+            predictor.predict({**obs, key: value})
+    history = obs["history"].copy()
+    history[1, 4, 5] = -1
+    with pytest.raises(ValueError, match=r"category feature.*the value -1.0 at index \(1, 4\)"):
+        predictor.predict({**obs, "history": history})
+    # No agent slot at all: nothing to predict, batched or not.
+    empty = {key: value[:0] for key, value in obs.items()}
+    assert predictor.predict(empty).shape == (0, 6, 2)
+    batch = {key: value[None, :0] for key, value in obs.items()}
+    assert predictor.predict(batch).shape == (1, 0, 6, 2)
+
+
 class Scripted(Predictor):
     """Constant velocity with ``value`` written at ``index`` of its (B, N, 6, 2) output."""
 

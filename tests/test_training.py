@@ -546,10 +546,27 @@ def test_a_run_locks_its_out_and_clears_what_a_killed_write_left(tmp_path, windo
             train("s2tnet", windows, None, out, config, SMALL, progress=False)
     assert not out.exists()
     killed = [tmp_path / ".m.pt.state.pt.x1.tmp", tmp_path / ".m.pt.x2.tmp"]  # mid-write
-    for path in killed:
+    others = [tmp_path / ".m.pt.txt.x3.tmp", tmp_path / ".m.pt.v2.state.pt.x4.tmp"]
+    for path in killed + others:
         path.write_bytes(b"half a checkpoint")
     assert train("s2tnet", windows, None, out, config, SMALL, progress=False)["step"] == 2
     assert not any(path.exists() for path in killed)
+    assert all(path.exists() for path in others)  # other files' writes, maybe in progress
+
+
+def test_a_run_killed_before_its_first_state_starts_afresh(tmp_path, windows, held_out, caplog):
+    out = tmp_path / "m.pt"
+    config = TrainConfig(steps=4, **{**FAST, "val_every": 2, "checkpoint_every": 4})
+    train("s2tnet", windows, held_out, out, config, SMALL, progress=False)
+    unbroken = torch.load(out, weights_only=True)
+    os.remove(f"{out}.state.pt")  # as if killed after the validation of step 2
+    torch.save({**unbroken, "step": 2}, out)
+    with caplog.at_level("WARNING", logger="s2t_gym.training"):
+        train("s2tnet", windows, held_out, out, config, SMALL, resume=True, progress=False)
+    assert "m.pt: this run's weights from before its first state; starting afresh" in caplog.text
+    resumed = torch.load(out, weights_only=True)
+    assert resumed["step"] == unbroken["step"]
+    assert all(torch.equal(resumed["model"][k], v) for k, v in unbroken["model"].items())
 
 
 def test_an_ignored_signal_stays_ignored(tmp_path, windows, monkeypatch):
@@ -908,3 +925,10 @@ def test_cli_train_repeats_a_checkpoints_recipe(tmp_path, data_dir, caplog):
     }
     assert repeated["test_rotations"] == rotations == 4
     assert repeated["processes"] == 1
+
+
+def test_a_batch_larger_than_the_data_is_warned_of(tmp_path, windows, caplog):
+    config = TrainConfig(steps=1, **FAST)  # batches of 8
+    with caplog.at_level("WARNING", logger="s2t_gym.training"):
+        train("s2tnet", windows[np.arange(5)], None, tmp_path / "m.pt", config, SMALL)
+    assert "batch size 8 is more than the 5 training windows" in caplog.text

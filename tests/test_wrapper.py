@@ -20,6 +20,7 @@ from s2t_gym.data.highway import SCENARIOS, make_highway_env, record_episode
 from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import make_predictor
+from s2t_gym.predictors.constant_velocity import ConstantVelocity
 from s2t_gym.wrappers import PREDICTION_COLOUR, PredictiveFeatureWrapper
 
 IDLE = 1
@@ -122,6 +123,32 @@ def test_features_are_cv_futures_in_the_ego_frame() -> None:
         future = last + velocity * np.arange(1, FUTURE_STEPS + 1)[:, None] - ego
         expected = np.stack([future @ ahead, future @ left], axis=1).reshape(-1)
         np.testing.assert_allclose(observation["predicted_future"][row], expected, atol=2e-3)
+
+
+class Recorder(ConstantVelocity):
+    """Constant velocity that keeps the last history it was given."""
+
+    def predict_batch(self, history, history_mask, category):
+        self.seen = history[0], history_mask[0]
+        return super().predict_batch(history, history_mask, category)
+
+
+def test_the_predictor_gets_the_scene_as_the_source_centres_it() -> None:
+    # Learned predictors are not invariant to the origin: the wrapper's scene must be the
+    # one they were trained on, where a recording of the same traffic centres it.
+    window = make_windows(record_episode("highway-fast-v0", seed=2, ego_policy="idle",
+                                         max_frames=12))[0]  # fmt: skip
+    recorder = Recorder()
+    env = wrapped(predictor=recorder)
+    env.reset(seed=2)
+    for _ in range(HISTORY_STEPS - 1):
+        env.step(IDLE)
+    history, mask = recorder.seen  # (M, 6, 6): the vehicles on the road now
+    present = window.considered[0]
+    assert mask.shape[0] == present.sum()
+    order = np.argsort(window.agent_id[0][present])  # the wrapper's ids count up from the ego
+    np.testing.assert_array_equal(mask, window.history_mask[0][present][order])
+    np.testing.assert_allclose(history, window.history[0][present][order], atol=1e-4)
 
 
 def test_normalised_features_are_the_metres_over_max_distance_clipped_to_two() -> None:

@@ -268,7 +268,8 @@ def resolve_data_dir(data_dir: str | os.PathLike[str] | None = None) -> Path:
     chosen = data_dir if data_dir is not None else os.environ.get(DATA_DIR_VARIABLE)
     if chosen is None:
         raise FileNotFoundError(
-            f"no ApolloScape folder given: pass --data-dir DIR or set {DATA_DIR_VARIABLE}"
+            f"no ApolloScape folder given: pass --data-dir DIR (data_dir= in Python) or set "
+            f"{DATA_DIR_VARIABLE}"
         )
     path = Path(chosen)
     if not (path / TRAIN_SUBDIR).is_dir() and not (path / TEST_FILE).is_file():
@@ -299,11 +300,16 @@ def select_files(
         names = list(names)
     try:
         files = train_files(data_dir)
-    except FileNotFoundError:
-        if names and all(Path(name).is_file() for name in names):
-            files = []
-        else:
+    except FileNotFoundError as error:
+        missing = [name for name in names or () if not Path(name).is_file()]
+        if not names:
             raise
+        if missing:
+            reason = _not_a_file(missing[0])
+            if not Path(missing[0]).is_dir():
+                reason += f"; a training sequence's name needs the ApolloScape folder ({error})"
+            raise FileNotFoundError(reason) from None
+        files = []
     if names is None:
         return files
     by_name = {f.name: f for f in files} | {f.stem: f for f in files}
@@ -313,6 +319,8 @@ def select_files(
             path = by_name[name]
         elif Path(name).is_file():
             path = Path(name)
+        elif Path(name).is_dir():
+            raise FileNotFoundError(_not_a_file(name))
         else:
             raise FileNotFoundError(
                 f"{name}: no such training sequence; names look like {files[0].name}"
@@ -325,6 +333,12 @@ def select_files(
         named_by[path.resolve()] = name
         chosen.append(path)
     return chosen
+
+
+def _not_a_file(name: str) -> str:
+    if Path(name).is_dir():
+        return f"{name}: a folder; name the sequence files in it"
+    return f"{name}: no such file"
 
 
 def test_file(data_dir: str | os.PathLike[str] | None = None) -> Path:

@@ -39,6 +39,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import load_env_creator
 
 from s2t_gym.atomic import write_text_atomic
 from s2t_gym.data.apolloscape import Sequence
@@ -46,12 +47,15 @@ from s2t_gym.data.scenes import BIG_VEHICLE, FRAME_SECONDS, SMALL_VEHICLE
 
 SCENARIOS = ("highway-fast-v0", "highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 """Scenarios that are tested. Other highway-env ids are accepted where their env takes the
-``config`` keyword and observes a Box (not parking's dict, nor lane-keeping)."""
+``config`` keyword and observes a Box (not parking's dict, nor lane-keeping); recording them
+needs an ego that takes meta-actions (not racetrack's continuous ones)."""
 POLICY_FREQUENCY = 2
 DEFAULT_SIMULATION_FREQUENCY = 10
 BIG_VEHICLE_LENGTH = 6.0
 HEADWAY_SECONDS = 1.5
 EGO_POLICIES = ("headway", "idle")
+META_ACTIONS = "DiscreteMetaAction"
+"""The highway-env action type that the recorded ego's policies choose from."""
 _CLOCK_TOLERANCE = 1e-9
 
 # intersection-v0 sets these IDMVehicle class attributes on reset and never restores them,
@@ -237,10 +241,32 @@ def vehicle_state(vehicles: list[Any]) -> tuple[np.ndarray, np.ndarray]:
     return state, category.astype(np.int64)
 
 
+def check_ego_actions(scenario: str) -> str:
+    """Return ``scenario`` if its ego takes highway-env's meta-actions by default (the ones
+    ``ego_action`` chooses from), else raise naming the scenarios to use instead."""
+    entry_point = gym.spec(check_scenario(scenario)).entry_point
+    default_config = getattr(load_env_creator(entry_point), "default_config", None)
+    action = default_config()["action"]["type"] if default_config else META_ACTIONS
+    if action != META_ACTIONS:
+        raise ValueError(
+            f"scenario {scenario!r}: its ego takes {action}, but a recording drives the ego "
+            f"with highway-env's {META_ACTIONS} (IDLE, SLOWER); choose a scenario such as "
+            f"{', '.join(SCENARIOS)}"
+        )
+    return scenario
+
+
 def ego_action(env: gym.Env, policy: str = "headway") -> int:
     """The ego's next action under ``policy`` (see the module docstring)."""
     base = env.unwrapped
-    actions = base.action_type.actions_indexes
+    actions = getattr(base.action_type, "actions_indexes", None)
+    if actions is None:
+        raise ValueError(
+            f"ego_policy {policy!r} drives the ego with highway-env's {META_ACTIONS} (IDLE, "
+            f"SLOWER), but this env's ego takes {type(base.action_type).__name__}; configure "
+            f"'action': {{'type': '{META_ACTIONS}'}} or choose a scenario such as "
+            f"{', '.join(SCENARIOS)}"
+        )
     if policy == "idle":
         return int(actions["IDLE"])
     if policy != "headway":

@@ -41,9 +41,11 @@ class ApolloScapeConfig(PredictionConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         owner = type(self).__name__
-        check_int(owner, "stride", self.stride, 1)
+        object.__setattr__(self, "stride", check_int(owner, "stride", self.stride, 1))
         if self.split not in SPLITS:
-            close = difflib.get_close_matches(str(self.split), SPLITS, n=1)
+            # An abbreviation ("val") names its split; else the nearest spelling.
+            close = [s for s in SPLITS if s.startswith(str(self.split))]
+            close = close or difflib.get_close_matches(str(self.split), SPLITS, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ValueError(
                 f"{owner}.split: expected one of {', '.join(SPLITS)}, got {self.split!r}{hint}"

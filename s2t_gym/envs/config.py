@@ -11,21 +11,26 @@ from __future__ import annotations
 
 import difflib
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
+
+import numpy as np
 
 from s2t_gym.envs.source import SceneSource
 
 ConfigT = TypeVar("ConfigT", bound="PredictionConfig")
 
 
-def check_int(owner: str, name: str, value: object, minimum: int) -> None:
-    """Raise unless ``value`` is an int (not a bool) of at least ``minimum``."""
-    if isinstance(value, bool) or not isinstance(value, int):
+def check_int(owner: str, name: str, value: object, minimum: int) -> int:
+    """``value`` as an int; raise unless it is an integer (numpy's too, not a bool) of at
+    least ``minimum``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{owner}.{name}: expected an int, got {value!r}")
     if value < minimum:
         raise ValueError(f"{owner}.{name}: expected an int >= {minimum}, got {value}")
+    return int(value)
 
 
 @dataclass(frozen=True)
@@ -39,7 +44,7 @@ class PredictionConfig:
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
-        check_int(owner, "max_agents", self.max_agents, 1)
+        object.__setattr__(self, "max_agents", check_int(owner, "max_agents", self.max_agents, 1))
         limit = self.position_limit
         if isinstance(limit, bool) or not isinstance(limit, (int, float)):
             raise TypeError(f"{owner}.position_limit: expected a number, got {limit!r}")

@@ -31,7 +31,7 @@ from s2t_gym.data.apolloscape import make_windows
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
-    check_scenario,
+    check_ego_actions,
     highway_config,
     make_highway_env,
     record_episode,
@@ -66,9 +66,10 @@ class HighwayConfig(PredictionConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         owner = type(self).__name__
-        check_int(owner, "stride", self.stride, 1)
+        object.__setattr__(self, "stride", check_int(owner, "stride", self.stride, 1))
         if self.max_frames is not None:
-            check_int(owner, "max_frames", self.max_frames, WINDOW_STEPS)
+            frames = check_int(owner, "max_frames", self.max_frames, WINDOW_STEPS)
+            object.__setattr__(self, "max_frames", frames)
         if self.ego_policy not in EGO_POLICIES:
             close = difflib.get_close_matches(str(self.ego_policy), EGO_POLICIES, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -76,7 +77,7 @@ class HighwayConfig(PredictionConfig):
                 f"{owner}.ego_policy: expected one of {', '.join(EGO_POLICIES)}, "
                 f"got {self.ego_policy!r}{hint}"
             )
-        check_scenario(self.scenario)
+        check_ego_actions(self.scenario)
         highway_config(self.simulation_frequency)
 
     def make_source(self) -> HighwaySource:

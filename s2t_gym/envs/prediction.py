@@ -230,7 +230,8 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._index += 1
         terminated = self._index == self._episode.batch_size
         observation = self._observation(None if terminated else self._index)
-        return observation, -error, terminated, False, info
+        # Not -error: a window with nothing to score rewards 0.0, not -0.0.
+        return observation, 0.0 - error, terminated, False, info
 
     def render(self) -> np.ndarray | None:
         """RGB frame (H, W, 3) uint8 of the window last scored, or the current one."""
@@ -268,7 +269,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 f"{windows.source[crowded]}: window {crowded} (frames "
                 f"{windows.frame_id[crowded, 0]}..{windows.frame_id[crowded, -1]}) has "
                 f"{counts[crowded]} agents, more than max_agents={self.config.max_agents}; "
-                f"make the env with max_agents={counts[crowded]} or more"
+                f"make the env with max_agents={counts[crowded]} or more (s2t-gym: --max-agents)"
             )
         windows = windows.pad_agents(self.config.max_agents)
         space = self.observation_space["history"]
@@ -280,7 +281,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 f"{windows.source[b]}: window {b}, agent {windows.agent_id[b, agent]}, history "
                 f"frame {t}: feature {FEATURES[feature]} = {value} is outside the observation "
                 f"bounds [{space.low[agent, t, feature]}, {space.high[agent, t, feature]}]"
-                + (" (raise position_limit)" if feature < 2 else "")
+                + (" (raise position_limit; s2t-gym: --position-limit)" if feature < 2 else "")
             )
         return windows
 

@@ -7,12 +7,12 @@ name (``register_source``) and gets an id whose ``kwargs`` name that source; see
 from __future__ import annotations
 
 import difflib
-import importlib
 
 import gymnasium as gym
 
 from s2t_gym.envs.apolloscape import ApolloScapeConfig
 from s2t_gym.envs.config import PredictionConfig
+from s2t_gym.plugins import import_named
 
 ENTRY_POINT = "s2t_gym.envs.prediction:PredictionEnv"
 
@@ -67,9 +67,8 @@ def source_config_class(name: str) -> type[PredictionConfig]:
             f"unknown scene source {name!r}; registered: {', '.join(registered_sources())}, "
             f"or give 'package.module:ConfigClass'.{hint}"
         )
-    module_name, _, class_name = target.partition(":")
     try:
-        found = getattr(importlib.import_module(module_name), class_name)
+        found = import_named(target)
     except (ImportError, AttributeError) as error:
         raise ValueError(
             f"cannot import the config of source {name!r} ({target}): {error}"

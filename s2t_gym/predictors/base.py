@@ -21,9 +21,24 @@ from typing import ClassVar
 
 import numpy as np
 
-from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
+from s2t_gym.data.scenes import CATEGORIES, CATEGORY, FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
+from s2t_gym.plugins import import_named
 
 OBSERVATION_KEYS = ("history", "history_mask", "category")
+
+
+def _check_values(name: str, values: np.ndarray, largest: int, batched: bool) -> None:
+    """Raise unless every entry of ``values`` (the observation's ``name``) is an integer from
+    0 to ``largest``, naming the first that is not and its index."""
+    if values.dtype == bool:
+        return
+    bad = ~np.isin(values, np.arange(largest + 1))
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(
+            f"{name}: the value {values[index].item()} at index "
+            f"{index if batched else index[1:]} is not an integer from 0 to {largest}"
+        )
 
 
 class Predictor(ABC):
@@ -51,8 +66,8 @@ class Predictor(ABC):
                 f"{NUM_FEATURES}), got {np.shape(observation['history'])}"
             )
         b, n = history.shape[:2]
-        history_mask = np.asarray(observation["history_mask"]).astype(bool)
-        category = np.asarray(observation["category"]).astype(np.int64)
+        history_mask = np.asarray(observation["history_mask"])
+        category = np.asarray(observation["category"])
         lead = (b, n) if batched else (n,)
         if history_mask.shape != (*lead, HISTORY_STEPS) or category.shape != lead:
             raise ValueError(
@@ -61,6 +76,9 @@ class Predictor(ABC):
                 f"{history_mask.shape} and {category.shape}"
             )
         history_mask, category = history_mask.reshape(b, n, HISTORY_STEPS), category.reshape(b, n)
+        _check_values("observation['history_mask']", history_mask, 1, batched)
+        _check_values("observation['category']", category, max(CATEGORIES), batched)
+        history_mask, category = history_mask.astype(bool), category.astype(np.int64)
         bad = ~np.isfinite(history) & history_mask[..., None]
         if bad.any():
             index = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -68,6 +86,12 @@ class Predictor(ABC):
                 f"observation['history']: the value {history[index]} at observed index "
                 f"{index if batched else index[1:]} is not finite"
             )
+        if n == 0:  # no agent slot: nothing to predict
+            empty = np.zeros((b, 0, FUTURE_STEPS, 2), np.float32)
+            return empty if batched else empty[0]
+        observed_category = np.where(history_mask, history[..., CATEGORY], 0)
+        label = "observation['history'] (its category feature, at an observed frame)"
+        _check_values(label, observed_category, max(CATEGORIES), batched)
         # Unobserved entries may hold anything (NaN included): models see zeros there.
         history = np.where(history_mask[..., None], history, np.float32(0))
         prediction = self.predict_batch(history, history_mask, category)
@@ -149,11 +173,8 @@ def predictor_class(name: str) -> type[Predictor]:
     if name in _REGISTRY:
         return _REGISTRY[name]
     if ":" in name:
-        import importlib
-
-        module_name, _, class_name = name.partition(":")
         try:
-            found = getattr(importlib.import_module(module_name), class_name)
+            found = import_named(name)
         except (ImportError, AttributeError) as error:
             raise ValueError(f"cannot import predictor {name!r}: {error}") from error
         if not (isinstance(found, type) and issubclass(found, Predictor)):

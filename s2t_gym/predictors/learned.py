@@ -275,7 +275,13 @@ class LearnedPredictor(Predictor):
                 config, model, checkpoint.get("test_rotations"), checkpoint.get("train_files")
             )
         except RuntimeError as error:
-            raise ValueError(f"{source}: weights do not fit {cls.name}'s model: {error}") from error
+            # torch lists one line per tensor after a heading: the first, and how many more.
+            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+            detail = lines[1] if len(lines) > 1 else lines[0] if lines else type(error).__name__
+            more = f" (and {len(lines) - 2} more)" if len(lines) > 2 else ""
+            raise ValueError(
+                f"{source}: weights do not fit {cls.name}'s model: {detail}{more}"
+            ) from error
         except (ValueError, TypeError) as error:
             raise ValueError(f"{source}: {error}") from error
 
