@@ -21,7 +21,7 @@ DEMO_ARGS ?= --predictor $(PREDICTOR) --split validation $(if $(filter s2tnet gr
 else
 DEMO_ARGS ?= --predictor $(PREDICTOR) --source highway --scenario highway-fast-v0 --episodes 3 --seed 0
 endif
-BENCH_PREDICTORS ?= cv
+BENCH_PREDICTORS ?= cv grip s2tnet
 SOURCES := s2t_gym tests benchmarks
 
 .PHONY: demo test test-all lint format bench install
@@ -46,7 +46,7 @@ format: $(VENV)/.installed
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/accuracy.py --predictors $(BENCH_PREDICTORS) \
 		--checkpoint $(foreach p,$(filter s2tnet grip,$(BENCH_PREDICTORS)),$(p)=heldout)
-	$(BIN)/python benchmarks/data_speed.py
+	$(BIN)/python benchmarks/data_speed.py --repeats 9
 
 install: $(VENV)/.installed
 

@@ -1,7 +1,7 @@
 """The paper's Table 2 ablations of S2TNet, trained at a reduced budget, on held-out files.
 
 Usage: python benchmarks/ablation.py [--data-dir DIR] [--steps 1000] [--rows 1 2 ...]
-                                     [--seeds 2] [--jobs 2] [--out-dir runs/ablation]
+                                     [--seeds 2] [--jobs CPUS] [--out-dir runs/ablation]
                                      [--json OUT]
 
 Every row trains the same recipe (``recipe`` below: the held-out recipe's peak rate of 1e-3
@@ -39,7 +39,7 @@ from s2t_gym.predictors.constant_velocity import ConstantVelocity  # noqa: E402
 from s2t_gym.predictors.s2tnet import S2TNetConfig  # noqa: E402
 from s2t_gym.training import TrainConfig, train  # noqa: E402
 
-DEFAULT_JSON = Path(__file__).parent / "results" / "ablation.json"
+RESULTS_DIR = Path(__file__).parent / "results"
 # Table 2: row -> (description, config changes from the full model, paper's WSADE/WSFDE).
 ROWS = {
     1: (
@@ -132,8 +132,11 @@ def main() -> None:
         "--jobs", type=positive_int, default=os.cpu_count(), help="rows trained at once"
     )
     parser.add_argument("--out-dir", type=Path, default=Path("runs/ablation"))
-    parser.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    parser.add_argument(
+        "--json", type=Path, default=None, help="default: results/ablation_<steps>.json"
+    )
     args = parser.parse_args()
+    args.json = args.json or RESULTS_DIR / f"ablation_{args.steps}.json"
     held_out = load_windows(select_files(args.data_dir, VALIDATION_FILES))
     cv = DisplacementMetrics()
     cv.update_scenes(ConstantVelocity().predict(held_out.observation()), held_out)

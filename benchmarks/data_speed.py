@@ -1,6 +1,6 @@
 """Data loading speed: read, validate and window all training files, versus ``numpy.loadtxt``.
 
-    python benchmarks/data_speed.py [--data-dir DIR] [--repeats 5] [--json OUT]
+    python benchmarks/data_speed.py [--data-dir DIR] [--repeats 5] [--stride 1] [--json OUT]
 
 Both sides read the same 53 files from disk in each repeat; the ratio is taken within a
 repeat (so machine load hits both sides alike) and the median over repeats is reported.

@@ -1,7 +1,8 @@
 """S2TNet speed on this machine: inference throughput and latency, FLOPs, training step.
 
 Usage: python benchmarks/s2tnet_speed.py [--data-dir DIR] [--checkpoint PT] [--threads N]
-                                        [--rotations K ...] [--compile] [--json OUT]
+                                        [--rotations K ...] [--max-windows N] [--compile]
+                                        [--json OUT]
 
 Windows are the held-out files' (``VALIDATION_FILES``, stride 1), padded per batch.
 Figures, each for every count of test-time rotations in ``--rotations`` (default: 1 and the

@@ -1,7 +1,8 @@
 """Cost of PredictiveFeatureWrapper over the bare highway-env step, per predictor.
 
-    python benchmarks/wrapper_speed.py [--predictors cv s2tnet] [--episodes 6] [--untrained]
-                                       [--compile] [--threads 1] [--json OUT]
+    python benchmarks/wrapper_speed.py [--predictors cv s2tnet] [--scenario highway-fast-v0]
+                                       [--episodes 6] [--untrained] [--compile]
+                                       [--threads 1] [--json OUT]
 
 The wrapped env's own highway-env step is timed inside each wrapped step (a timing layer
 between the two), so the overhead (wrapped step / bare step - 1, on total time) compares

@@ -285,7 +285,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=None,
         metavar="M",
-        help="bound (m) on |x| and |y| about a window's centre (1000)",
+        help="bound (m) on |x| and |y| about a window's centre (1000; highway traffic 2000)",
     )
     parser.add_argument(
         "--max-windows",

@@ -502,7 +502,8 @@ def train(
     is an error, never overwritten; so is a resume whose predictor, configs, training or
     validation files or processes differ from the state's, except a new ``checkpoint_every``,
     or a new ``steps`` (not below the state's step) or ``decay_steps`` that leaves the rates
-    of the steps taken unchanged.
+    of the steps taken unchanged. An ``out`` without its state is refused too, unless a run of
+    these very settings wrote it before its first state was saved: that run starts afresh.
 
     Stops after ``config.steps`` steps, or at the first step to end past ``minutes`` of
     wall-clock time; a SIGINT or SIGTERM ends the step in progress, saves the state and
