@@ -5,8 +5,8 @@ Every subcommand is an entry of ``COMMANDS``: a module and the names of two func
 subcommand runs, so one subcommand's missing or broken module cannot break the others.
 User errors (bad arguments, bad data, a user's class that does not fit) are raised as
 ``ValueError``, ``TypeError``, ``RuntimeError`` or ``OSError`` by the library and reported
-here on one line; any other error (a bug, in a user's class or here) keeps its traceback and
-exits with 3, so that exit code 1 always means a failed gate.
+here on one line (a user's class raising one of them included); an exception of any other
+type keeps its traceback and exits with 3, so that exit code 1 always means a failed gate.
 
 Exit codes: 0 success, 1 a ``--fail-above`` gate failed, 2 bad arguments or data, 3 an
 unexpected error, 130 interrupted.

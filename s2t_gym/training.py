@@ -849,13 +849,15 @@ def _train(
 def _published_by(
     out: Path, predictor: str, model_config: Any, config: TrainConfig, train_files: list[str]
 ) -> bool:
-    """Whether ``out`` holds weights that a run of exactly these settings published."""
+    """Whether ``out`` holds weights that a run of exactly these settings published before
+    its first state (the first is saved at step ``checkpoint_every``, after publishing)."""
     try:
         checkpoint = load_checkpoint_file(out)
     except ValueError:
         return False
     return (
-        checkpoint.get("predictor") == predictor
+        checkpoint.get("step", math.inf) <= config.checkpoint_every
+        and checkpoint.get("predictor") == predictor
         and checkpoint.get("config") == dataclasses.asdict(model_config)
         and checkpoint.get("train_config") == dataclasses.asdict(config)
         and checkpoint.get("train_files") == train_files

@@ -556,11 +556,14 @@ def test_a_run_locks_its_out_and_clears_what_a_killed_write_left(tmp_path, windo
 
 def test_a_run_killed_before_its_first_state_starts_afresh(tmp_path, windows, held_out, caplog):
     out = tmp_path / "m.pt"
-    config = TrainConfig(steps=4, **{**FAST, "val_every": 2, "checkpoint_every": 4})
+    config = TrainConfig(steps=4, **{**FAST, "val_every": 2, "checkpoint_every": 3})
     train("s2tnet", windows, held_out, out, config, SMALL, progress=False)
     unbroken = torch.load(out, weights_only=True)
-    os.remove(f"{out}.state.pt")  # as if killed after the validation of step 2
-    torch.save({**unbroken, "step": 2}, out)
+    os.remove(f"{out}.state.pt")
+    torch.save({**unbroken, "step": 4}, out)  # a finished run's weights, its state cleaned up
+    with pytest.raises(ValueError, match="m.pt: a model is there without its state"):
+        train("s2tnet", windows, held_out, out, config, SMALL, resume=True, progress=False)
+    torch.save({**unbroken, "step": 2}, out)  # as if killed after the validation of step 2
     with caplog.at_level("WARNING", logger="s2t_gym.training"):
         train("s2tnet", windows, held_out, out, config, SMALL, resume=True, progress=False)
     assert "m.pt: this run's weights from before its first state; starting afresh" in caplog.text
