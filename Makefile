@@ -24,7 +24,7 @@ endif
 BENCH_PREDICTORS ?= cv grip s2tnet
 SOURCES := s2t_gym tests benchmarks
 
-.PHONY: demo test test-all lint format bench install
+.PHONY: demo test test-all lint format type bench install
 
 demo: $(VENV)/.installed
 	$(BIN)/s2t-gym evaluate $(DEMO_ARGS)
@@ -42,6 +42,9 @@ lint: $(VENV)/.installed
 format: $(VENV)/.installed
 	$(BIN)/ruff format $(SOURCES)
 	$(BIN)/ruff check --fix $(SOURCES)
+
+type: $(VENV)/.installed
+	$(BIN)/mypy s2t_gym
 
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/accuracy.py --predictors $(BENCH_PREDICTORS) \

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 
-def replace_atomically(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
+def replace_atomically(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
     """Have ``write`` fill a temporary file in ``path``'s folder, then rename it to ``path``.
 
     On any error the temporary file is removed and ``path`` keeps its old content.

@@ -145,9 +145,10 @@ def build_predictor(args: argparse.Namespace, traffic: str = "apolloscape") -> P
             )
         predictor.test_rotations = args.test_rotations
     if args.compile:
-        if not callable(getattr(predictor, "compile", None)):
+        compile_model = getattr(predictor, "compile", None)
+        if not callable(compile_model):
             raise ValueError(f"--compile: predictor {args.predictor!r} has no torch model")
-        predictor.compile()
+        compile_model()
     return predictor
 
 

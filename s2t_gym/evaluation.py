@@ -12,7 +12,7 @@ import warnings
 from collections.abc import Callable, Iterator, Mapping
 from collections.abc import Sequence as SequenceOf
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -85,16 +85,16 @@ def evaluate(
         raise TypeError(
             f"evaluate: metrics must be a DisplacementMetrics, got {type(metrics).__name__}"
         )
-    owned = not isinstance(env_or_config, gym.Env)
-    if owned:
-        env: gym.Env = PredictionEnv(source, config=env_or_config, **options)
+    env: gym.Env
+    if not isinstance(env_or_config, gym.Env):
+        env, owned = PredictionEnv(source, config=env_or_config, **options), True
     elif options:
         raise ValueError(
             f"evaluate: options {sorted(options)} cannot change an existing env; "
             "pass a config instead of the env"
         )
     else:
-        env = env_or_config
+        env, owned = env_or_config, False
     base = env.unwrapped
     if not isinstance(base, PredictionEnv):
         raise TypeError(f"evaluate: expected a PredictionEnv, got {type(base).__name__}")
@@ -177,8 +177,8 @@ def _episode_plan(
 ) -> list[dict[str, Any]]:
     """The ``reset`` keyword arguments of each episode to play."""
     named = base.source.episodes()
-    if isinstance(episodes, int) and not isinstance(episodes, bool):
-        check_int("evaluate", "episodes", episodes, 1)
+    if isinstance(episodes, int):
+        check_int("evaluate", "episodes", episodes, 1)  # a bool is refused here
         if not named:
             return [{"seed": seed + i} for i in range(episodes)]
         if episodes > len(named):
@@ -258,9 +258,10 @@ def _play_steps(
 ) -> Iterator[None]:
     """Step one episode (at most ``limit`` windows) through the env, scoring each window."""
     observation, _ = env.reset(**reset_kwargs)
+    base = cast(PredictionEnv, env.unwrapped)  # evaluate checked it
     done = 0
     while limit is None or done < limit:
-        scene = env.unwrapped.current_scene
+        scene = base.current_scene
         prediction = _predict(predictor, observation, f"{_label(reset_kwargs)}, window {done}")
         metrics.update_scenes(prediction[None], scene)
         observation, _, terminated, truncated, _ = env.step(prediction)
@@ -280,7 +281,9 @@ def _play_batched(
 ) -> Iterator[None]:
     """Predict one episode (at most ``limit`` windows) ``batch_size`` windows at a time."""
     env.reset(**reset_kwargs)
-    windows = env.unwrapped.episode
+    windows = cast(PredictionEnv, env.unwrapped).episode  # evaluate checked the env
+    if windows is None:
+        raise RuntimeError("evaluate: the env's reset() did not reset its PredictionEnv")
     count = windows.batch_size if limit is None else min(windows.batch_size, limit)
     for start in range(0, count, batch_size):
         chunk = windows[np.arange(start, min(start + batch_size, count))]

@@ -256,8 +256,8 @@ def update_average(average: nn.Module, model: nn.Module, step: int, config: Trai
     with torch.no_grad():
         for kept, current in zip(average.parameters(), model.parameters(), strict=True):
             kept.lerp_(current, 1.0 - decay)
-        for kept, current in zip(average.buffers(), model.buffers(), strict=True):
-            kept.copy_(current)
+        for kept_buffer, buffer in zip(average.buffers(), model.buffers(), strict=True):
+            kept_buffer.copy_(buffer)
 
 
 def _tensors(batch: SceneBatch) -> dict[str, torch.Tensor]:
@@ -415,7 +415,7 @@ def optimizer_step(
     optimizer: torch.optim.Optimizer,
     batch: dict[str, torch.Tensor],
     config: TrainConfig,
-    weights: torch.Tensor,
+    weights: torch.Tensor | None,
     rate: float,
 ) -> torch.Tensor:
     """One step at learning rate ``rate``: forward in training mode, the loss, backward,
@@ -581,8 +581,11 @@ def _train(
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
 
     train_files = sorted({Path(str(source)).name for source in train_windows.source})
-    validated = val_windows is not None and len(val_windows) > 0
-    val_files = sorted({Path(str(s)).name for s in val_windows.source}) if validated else []
+    if val_windows is not None and len(val_windows) == 0:
+        val_windows = None  # no windows: a run without validation
+    val_files = (
+        sorted({Path(str(s)).name for s in val_windows.source}) if val_windows is not None else []
+    )
     shared = sorted(set(train_files) & set(val_files))
     if shared:
         raise ValueError(
@@ -677,13 +680,12 @@ def _train(
         step, summary = state["step"], state["summary"]
         logger.info("resuming %s from step %d", state_path, step)
 
+    trained: nn.Module = model
     if distributed:
         ids = [device.index] if device.type == "cuda" else None
         trained = nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    else:
-        trained = model
     data = WindowSet(train_windows)
-    validation = WindowSet(val_windows) if validated else None
+    validation = WindowSet(val_windows) if val_windows is not None else None
     weights = category_weights(data.windows).to(device) if config.category_weights else None
     per_epoch = len(data.batches(config.batch_size, torch.Generator())) // world
     if per_epoch < 1:
@@ -697,7 +699,8 @@ def _train(
     # A resumed run's log drops what a killed call logged after its last saved step.
     writer = _writer(log_dir, step) if rank == 0 and log_dir is not None else None
     bar = _progress(step, config.steps, enabled=progress and rank == 0)
-    started, epoch_cache = time.monotonic(), (-1, [])
+    started = time.monotonic()
+    epoch_cache: tuple[int, list[np.ndarray]] = (-1, [])
     earlier_seconds = summary.get("train_seconds", 0.0)  # of the runs this one resumes
 
     def save_state() -> None:
@@ -744,9 +747,9 @@ def _train(
                 scores=scores,
             )
 
-    def validate_and_publish(select: bool = True) -> None:
+    def validate_and_publish(windows: WindowSet, select: bool = True) -> None:
         final = ema if ema is not None else model
-        scores = validate(cls(model_config, final, config.val_rotations), validation)
+        scores = validate(cls(model_config, final, config.val_rotations), windows)
         if select:
             summary["history"].append(
                 {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
@@ -799,7 +802,7 @@ def _train(
                 if validation is not None and (
                     step % config.val_every == 0 or step == config.steps
                 ):
-                    validate_and_publish()
+                    validate_and_publish(validation)
                 elif validation is None and step % config.checkpoint_every == 0:
                     publish(None)
                 if step % config.checkpoint_every == 0 or step == config.steps:
@@ -826,7 +829,7 @@ def _train(
         elif stopped and summary["best"] is None and not signalled:
             # Stopped by the clock before the first validation: the weights so far, outside
             # the selection, so that resuming picks the same best as an unbroken run.
-            validate_and_publish(select=False)
+            validate_and_publish(validation, select=False)
         save_state()
         bar.close()
         if writer is not None:

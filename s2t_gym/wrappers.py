@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import deque
-from typing import Any
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +22,7 @@ from s2t_gym.data.highway import (
     POLICY_FREQUENCY,
     SimulatorClock,
     VehicleTracker,
+    highway_base,
     restore_simulator_defaults,
     vehicle_state,
     warn_if_not_trained_on,
@@ -38,8 +39,12 @@ PREDICTION_COLOUR = (220, 30, 200)
 
 def _check_positive(name: str, value: object, integer: bool = False) -> None:
     kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
-    number = isinstance(value, kinds) and not isinstance(value, bool)
-    if not number or not math.isfinite(value) or value <= 0:  # type: ignore[arg-type]
+    if (
+        not isinstance(value, kinds)
+        or isinstance(value, bool)
+        or not math.isfinite(value)
+        or value <= 0
+    ):
         kind = "integer" if integer else "number"
         raise ValueError(f"{name}: expected a positive finite {kind}, got {value!r}")
 
@@ -207,11 +212,15 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         high = np.where(np.isfinite(inner.high), inner.high, bound).reshape(shape)
         return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
+    def _box(self, key: str) -> spaces.Box:
+        """The ``Box`` of ``key`` in the observation space (every key's is one)."""
+        return cast(spaces.Box, cast(spaces.Dict, self.observation_space)[key])
+
     def _observation_feature(self, observation: np.ndarray) -> np.ndarray:
         """The wrapped env's observation as the ``observation`` key holds it."""
         if self._image:
             return np.asarray(observation, np.uint8)
-        space = self.observation_space[OBSERVATION_KEY]
+        space = self._box(OBSERVATION_KEY)
         inner = np.asarray(observation, np.float32).reshape(space.shape)
         if not self._warned_clipping and ((inner < space.low) | (inner > space.high)).any():
             self._warned_clipping = True
@@ -239,7 +248,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
                 "spaces were built on; wrap an env made with that config instead"
             )
         self._clock = SimulatorClock()
-        self._clock.attach(self.env.unwrapped.road)
+        self._clock.attach(highway_base(self.env).road)
         self._tracker.reset()
         self._frames.clear()
         self._pending.clear()
@@ -247,11 +256,13 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._episode_metrics = DisplacementMetrics()
         return self._augment(observation, info)
 
-    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+    def step(
+        self, action: Any
+    ) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
         if self._frame < 0:
             raise ResetNeeded("call reset() before step()")
         observation, reward, terminated, truncated, info = self.env.step(action)
-        self._clock.attach(self.env.unwrapped.road)
+        self._clock.attach(highway_base(self.env).road)
         self._clock.check_frame()
         observation, info = self._augment(observation, info)
         return observation, reward, terminated, truncated, info
@@ -259,7 +270,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     def _augment(
         self, observation: np.ndarray, info: dict[str, Any]
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        base = self.env.unwrapped
+        base = highway_base(self.env)
         vehicles = list(base.road.vehicles)
         ids = self._tracker.ids(vehicles)
         state, category = vehicle_state(vehicles)
@@ -290,7 +301,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         nearest = nearest[distance[nearest] <= self.max_distance]
         k = nearest.size
         future = np.zeros((self.num_vehicles, 2 * FUTURE_STEPS), np.float32)
-        limit = self.observation_space[FUTURE_KEY].high[0, 0]
+        limit = self._box(FUTURE_KEY).high[0, 0]
         flat = ego_future[nearest].reshape(k, 2 * FUTURE_STEPS)  # k may be 0: none in range
         future[:k] = np.clip(flat / self.unit, -limit, limit)
         row_mask = np.zeros((self.num_vehicles, 1), np.float32)

@@ -313,7 +313,8 @@ def select_files(
     if names is None:
         return files
     by_name = {f.name: f for f in files} | {f.stem: f for f in files}
-    chosen, named_by = [], {}  # the files, and the name that chose each (resolved) one
+    chosen: list[Path] = []  # the files
+    named_by: dict[Path, str] = {}  # the name that chose each (resolved) one
     for name in names:
         if name in by_name:
             path = by_name[name]

@@ -35,7 +35,7 @@ import os
 import warnings
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -44,6 +44,9 @@ from gymnasium.envs.registration import load_env_creator
 from s2t_gym.atomic import write_text_atomic
 from s2t_gym.data.apolloscape import Sequence
 from s2t_gym.data.scenes import BIG_VEHICLE, FRAME_SECONDS, SMALL_VEHICLE
+
+if TYPE_CHECKING:
+    from highway_env.envs.common.abstract import AbstractEnv
 
 SCENARIOS = ("highway-fast-v0", "highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 """Scenarios that are tested. Other highway-env ids are accepted where their env takes the
@@ -244,7 +247,8 @@ def vehicle_state(vehicles: list[Any]) -> tuple[np.ndarray, np.ndarray]:
 def check_ego_actions(scenario: str) -> str:
     """Return ``scenario`` if its ego takes highway-env's meta-actions by default (the ones
     ``ego_action`` chooses from), else raise naming the scenarios to use instead."""
-    entry_point = gym.spec(check_scenario(scenario)).entry_point
+    # check_scenario accepts only a "highway_env...." module path as the entry point.
+    entry_point = cast(str, gym.spec(check_scenario(scenario)).entry_point)
     default_config = getattr(load_env_creator(entry_point), "default_config", None)
     action = default_config()["action"]["type"] if default_config else META_ACTIONS
     if action != META_ACTIONS:
@@ -256,9 +260,14 @@ def check_ego_actions(scenario: str) -> str:
     return scenario
 
 
+def highway_base(env: gym.Env) -> AbstractEnv:
+    """The highway-env env under ``env``'s wrappers, typed as one (not checked)."""
+    return cast("AbstractEnv", env.unwrapped)
+
+
 def ego_action(env: gym.Env, policy: str = "headway") -> int:
     """The ego's next action under ``policy`` (see the module docstring)."""
-    base = env.unwrapped
+    base = highway_base(env)
     actions = getattr(base.action_type, "actions_indexes", None)
     if actions is None:
         raise ValueError(
@@ -295,17 +304,17 @@ class TrafficRecorder:
         self._columns = []
         self.frame = -1
         self.clock = SimulatorClock()
-        self.clock.attach(env.unwrapped.road)
+        self.clock.attach(highway_base(env).road)
         self._record(env)
 
     def step(self, env: gym.Env) -> None:
         """Call right after ``env.step()``: checks that 0.5 s passed and records the frame."""
-        self.clock.attach(env.unwrapped.road)
+        self.clock.attach(highway_base(env).road)
         self.clock.check_frame()
         self._record(env)
 
     def _record(self, env: gym.Env) -> None:
-        vehicles = list(env.unwrapped.road.vehicles)
+        vehicles = list(highway_base(env).road.vehicles)
         ids = self.tracker.ids(vehicles)
         state, category = vehicle_state(vehicles)
         self.frame += 1

@@ -122,9 +122,8 @@ class SceneBatch:
 
     def __getitem__(self, index: int | slice | np.ndarray) -> SceneBatch:
         """Select scenes along the batch axis (an int keeps a batch axis of one)."""
-        if isinstance(index, (int, np.integer)):
-            index = [int(index)]
-        return SceneBatch(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+        chosen = [int(index)] if isinstance(index, (int, np.integer)) else index
+        return SceneBatch(**{f.name: getattr(self, f.name)[chosen] for f in fields(self)})
 
     def pad_agents(self, num_agents: int) -> SceneBatch:
         """Return the batch with exactly ``num_agents`` slots (extra slots are padding).

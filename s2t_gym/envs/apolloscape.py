@@ -88,7 +88,7 @@ class ApolloScapeSource:
     """
 
     name = "apolloscape"
-    categories = CATEGORIES
+    categories: tuple[int, ...] = CATEGORIES
 
     def __init__(self, config: ApolloScapeConfig) -> None:
         self.config = config
@@ -102,9 +102,9 @@ class ApolloScapeSource:
             if config.files is None and config.split == "train":
                 paths = [p for p in paths if p.name not in VALIDATION_FILES]
         self.paths: tuple[Path, ...] = tuple(paths)
-        names = [p.name for p in self.paths]
+        file_names = [p.name for p in self.paths]
         # Two files of one name (recordings in two folders) are each named by their path.
-        self._names = tuple(p.name if names.count(p.name) == 1 else str(p) for p in self.paths)
+        self._names = tuple(p.name if file_names.count(p.name) == 1 else str(p) for p in self.paths)
         self._by_name = {str(p): p for p in self.paths}
         for name, path in zip(self._names, self.paths, strict=True):
             if name == path.name:

@@ -93,7 +93,7 @@ class HighwaySource:
     """
 
     name = "highway"
-    categories = (SMALL_VEHICLE, BIG_VEHICLE)
+    categories: tuple[int, ...] = (SMALL_VEHICLE, BIG_VEHICLE)
 
     def __init__(self, config: HighwayConfig) -> None:
         self.config = config

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -173,7 +173,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         n, limit = self.config.max_agents, self.config.position_limit
         low = np.array([-limit, -limit, 0, 0, -HEADING_LIMIT, 0], np.float32)
         high = np.array([limit, limit, SIZE_LIMIT, SIZE_LIMIT, HEADING_LIMIT, max(CATEGORIES)])
-        self.observation_space = spaces.Dict(
+        observation_space = spaces.Dict(
             {
                 "history": spaces.Box(
                     np.broadcast_to(low, (n, HISTORY_STEPS, NUM_FEATURES)),
@@ -184,6 +184,8 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 "category": spaces.MultiDiscrete(np.full(n, NUM_CATEGORY_VALUES, np.int64)),
             }
         )
+        # gymnasium types a Dict space's samples as dict[str, Space]; they are arrays.
+        self.observation_space = cast(spaces.Space[dict[str, np.ndarray]], observation_space)
         self.action_space = spaces.Box(-limit, limit, (n, FUTURE_STEPS, 2), np.float32)
         self._episode: SceneBatch | None = None
         self._index = 0
@@ -218,8 +220,8 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     def step(
         self, action: np.ndarray
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        scene = self.current_scene
-        if scene is None:
+        episode, scene = self._episode, self.current_scene
+        if episode is None or scene is None:
             raise ResetNeeded("call reset() before step(): no episode is running")
         prediction = self._check_action(action)
         metrics = DisplacementMetrics()
@@ -228,7 +230,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         info = self._window_info(self._index) | _score_info(metrics) | {"weighted_error": error}
         self._scored = (scene, prediction)
         self._index += 1
-        terminated = self._index == self._episode.batch_size
+        terminated = self._index == episode.batch_size
         observation = self._observation(None if terminated else self._index)
         # Not -error: a window with nothing to score rewards 0.0, not -0.0.
         return observation, 0.0 - error, terminated, False, info
@@ -272,7 +274,7 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 f"make the env with max_agents={counts[crowded]} or more (s2t-gym: --max-agents)"
             )
         windows = windows.pad_agents(self.config.max_agents)
-        space = self.observation_space["history"]
+        space = cast(spaces.Box, cast(spaces.Dict, self.observation_space)["history"])
         outside = (windows.history < space.low) | (windows.history > space.high)
         if outside.any():
             b, agent, t, feature = np.argwhere(outside)[0]
@@ -294,14 +296,17 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 "history_mask": np.zeros((n, HISTORY_STEPS), np.int8),
                 "category": np.zeros(n, np.int64),
             }
+        episode = self._episode
+        assert episode is not None, "called after reset() has set the episode"
         return {
-            "history": self._episode.history[index].copy(),
-            "history_mask": self._episode.history_mask[index].astype(np.int8),
-            "category": self._episode.category[index].copy(),
+            "history": episode.history[index].copy(),
+            "history_mask": episode.history_mask[index].astype(np.int8),
+            "category": episode.category[index].copy(),
         }
 
     def _window_info(self, index: int) -> dict[str, Any]:
         episode = self._episode
+        assert episode is not None, "called after reset() has set the episode"
         return {
             "source": self.source.name,
             "sequence": str(episode.source[index]),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS
@@ -20,7 +22,7 @@ class ConstantVelocity(Predictor):
     def predict_batch(
         self, history: np.ndarray, history_mask: np.ndarray, category: np.ndarray
     ) -> np.ndarray:
-        seen = history_mask.any(axis=2)  # (B, N)
+        seen = cast(np.ndarray, history_mask.any(axis=2))  # (B, N)
         first = np.argmax(history_mask, axis=2)  # (B, N)
         last = HISTORY_STEPS - 1 - np.argmax(history_mask[:, :, ::-1], axis=2)  # (B, N)
         xy = history[..., :2]  # (B, N, T, 2)

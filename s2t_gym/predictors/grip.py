@@ -202,6 +202,9 @@ class MaskedBatchNorm(nn.Module):
     features while training) and are zero on output.
     """
 
+    running_mean: torch.Tensor
+    running_var: torch.Tensor
+
     def __init__(self, channels: int, momentum: float = 0.1, eps: float = 1e-5) -> None:
         super().__init__()
         self.momentum, self.eps = momentum, eps
@@ -277,7 +280,9 @@ class GraphConvBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, graph: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, N, T, C_in), (B, K, N, N), (B, N, 1, 1) -> (B, N, T, C_out)."""
-        residual = x if self.project is None else self.project_norm(self.project(x), mask)
+        residual = x
+        if self.project is not None and self.project_norm is not None:  # both or neither
+            residual = self.project_norm(self.project(x), mask)
         x = self.temporal(self.spatial(x, graph), mask)
         return torch.relu(x + residual)
 
@@ -334,12 +339,13 @@ class Grip(nn.Module):
             if config.published
             else nn.Embedding(max(CATEGORIES) + 1, config.category_embedding)
         )
-        self.decoders = nn.ModuleList(Seq2SeqDecoder(config) for _ in range(config.num_decoders))
+        decoders = [Seq2SeqDecoder(config) for _ in range(config.num_decoders)]
         if config.start_at_cv:
             # Start exactly at constant velocity: the decoders learn corrections to it.
-            for decoder in self.decoders:
+            for decoder in decoders:
                 nn.init.zeros_(decoder.output.weight)
                 nn.init.zeros_(decoder.output.bias)
+        self.decoders = nn.ModuleList(decoders)
 
     def features(
         self,
@@ -354,7 +360,7 @@ class Grip(nn.Module):
         # Wrapped, since rotations may leave it anywhere; ignored at missing frames.
         heading = torch.remainder(history[..., HEADING : HEADING + 1] + math.pi, 2 * math.pi)
         heading = (heading - math.pi) * present  # (B, N, T, 1)
-        if self.config.published:
+        if self.category_embedding is None:  # the published inputs
             parts = [step, heading, present]
         else:
             embedded = self.category_embedding(category)  # (B, N, E)

@@ -34,7 +34,8 @@ from s2t_gym.data.scenes import HEADING, X, Y
 from s2t_gym.predictors.base import Predictor
 
 if TYPE_CHECKING:
-    from typing import Self  # Python 3.11; annotations only, so 3.10 runs without it
+    # typing.Self is Python 3.11; annotations only, so 3.10 runs without typing_extensions.
+    from typing_extensions import Self
 
 WEIGHTS_DIR = Path(__file__).with_name("weights")
 
@@ -173,7 +174,8 @@ class LearnedPredictor(Predictor):
         ``options`` go to ``torch.compile`` (default: inductor, ``dynamic=True``, as the
         number of agents changes from scene to scene).
         """
-        self._forward = torch.compile(self.model, **({"dynamic": True} | options))
+        options.setdefault("dynamic", True)
+        self._forward = torch.compile(self.model, **options)
         return self
 
     @torch.inference_mode()

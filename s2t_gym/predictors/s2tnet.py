@@ -45,7 +45,7 @@ import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -366,8 +366,9 @@ class SeparableConvolution(nn.Module):
         """(S, L, C) -> (S, L, C)."""
         padded, length = F.pad(x, (0, 0, *self.padding)), x.shape[1]  # (S, L + K - 1, C)
         weight = self.depthwise.weight[:, 0]  # (C, K)
+        bias = cast(torch.Tensor, self.depthwise.bias)  # the convolution is built with one
         # A sum over shifted slices, not unfold: its backward is much cheaper on CPU.
-        y = self.depthwise.bias + sum(
+        y = bias + sum(
             padded[:, i : i + length] * weight[:, i] for i in range(self.kernel)
         )  # (S, L, C)
         return self.project(F.relu(self.expand(y)))
@@ -379,7 +380,8 @@ class SeparableConvolution(nn.Module):
         window = torch.cat([cache["conv"], x], dim=1)  # (S, K, C), zeros before the start
         cache["conv"] = window[:, 1:]
         weight = self.depthwise.weight[:, 0, :].t()  # (K, C)
-        y = (window * weight).sum(dim=1, keepdim=True) + self.depthwise.bias  # (S, 1, C)
+        bias = cast(torch.Tensor, self.depthwise.bias)  # the convolution is built with one
+        y = (window * weight).sum(dim=1, keepdim=True) + bias  # (S, 1, C)
         return self.project(F.relu(self.expand(y)))
 
 
@@ -398,7 +400,7 @@ class FeedForward(nn.Module):
         return self(x)
 
 
-def _sublayer(config: S2TNetConfig, causal: bool) -> nn.Module:
+def _sublayer(config: S2TNetConfig, causal: bool) -> SeparableConvolution | FeedForward:
     return SeparableConvolution(config, causal) if config.sublayer == "sc" else FeedForward(config)
 
 
@@ -508,6 +510,8 @@ def _dropout(model: nn.Module, enabled: bool) -> Iterator[None]:
 
 class S2TNet(nn.Module):
     """The whole network: (B, N, 6, 6) history -> (B, N, 6, 2) future positions."""
+
+    positional: torch.Tensor
 
     def __init__(self, config: S2TNetConfig) -> None:
         super().__init__()
@@ -627,7 +631,7 @@ class S2TNet(nn.Module):
         positional = self.positional[HISTORY_STEPS + position]
         y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
         for layer, cache in zip(self.decoder, caches, strict=True):
-            y = layer.step(y, memory, key_mask, cache)
+            y = cast(TemporalDecoderLayer, layer).step(y, memory, key_mask, cache)
         return to_scene(self.generator(y, speed)[:, 0], axis)
 
     def forward(
