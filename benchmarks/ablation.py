@@ -27,17 +27,18 @@ from pathlib import Path
 
 import torch
 
+from s2t_gym.cli import positive_int, write_json_atomic
+from s2t_gym.data.apolloscape import load_windows, select_files, train_files
+from s2t_gym.data.scenes import SceneBatch
+from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.metrics import DisplacementMetrics
+from s2t_gym.predictors.constant_velocity import ConstantVelocity
+from s2t_gym.predictors.s2tnet import S2TNetConfig
+from s2t_gym.training import TrainConfig, train
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
-
-from s2t_gym.cli import positive_int, write_json_atomic  # noqa: E402
-from s2t_gym.data.apolloscape import load_windows, select_files, train_files  # noqa: E402
-from s2t_gym.data.scenes import SceneBatch  # noqa: E402
-from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
-from s2t_gym.metrics import DisplacementMetrics  # noqa: E402
-from s2t_gym.predictors.constant_velocity import ConstantVelocity  # noqa: E402
-from s2t_gym.predictors.s2tnet import S2TNetConfig  # noqa: E402
-from s2t_gym.training import TrainConfig, train  # noqa: E402
 
 RESULTS_DIR = Path(__file__).parent / "results"
 # Table 2: row -> (description, config changes from the full model, paper's WSADE/WSFDE).

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from machine import machine
 
 from s2t_gym.cli import format_counts, format_table, positive_int, write_json_atomic
 from s2t_gym.data.splits import VALIDATION_FILES
@@ -37,6 +36,10 @@ from s2t_gym.evaluation import evaluate
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import make_predictor
 from s2t_gym.predictors.learned import LearnedPredictor
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "accuracy.json"
 FRAME_GROUPS = {"1": (1, 1), "2-5": (2, 5), "6": (6, 6)}

@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from machine import machine
 
 from s2t_gym.cli import positive_int, write_json_atomic
 from s2t_gym.data import load_windows, read_sequence, train_files
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "data_speed.json"
 

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import torch
-from machine import machine
 
 from s2t_gym.cli import write_json_atomic
 from s2t_gym.data.apolloscape import (
@@ -32,6 +32,10 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.metrics import CATEGORY_TYPES
 from s2t_gym.predictors.frames import heading_offset
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "headings.json"
 FRAME_GROUPS = {"1": (1, 1), "2-5": (2, 5), "6": (6, 6)}

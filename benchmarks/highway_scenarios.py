@@ -18,17 +18,20 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import sys
 import tempfile
 import time
 from pathlib import Path
-
-from machine import machine
 
 from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
 from s2t_gym.data.highway import check_scenario, record_episodes, write_sequence
 from s2t_gym.envs import PredictionEnv
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import make_predictor
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "highway_scenarios.json"
 SCENARIOS = ["highway-fast-v0", "highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"]

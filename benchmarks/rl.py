@@ -28,17 +28,21 @@ from __future__ import annotations
 import argparse
 import ast
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-from machine import machine
 
 from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
 from s2t_gym.data.highway import make_highway_env
 from s2t_gym.predictors import make_predictor
 from s2t_gym.wrappers import OBSERVATION_KEY, PredictiveFeatureWrapper
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "rl.json"
 SCENARIO = "highway-fast-v0"

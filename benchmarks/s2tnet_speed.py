@@ -37,14 +37,11 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import machine  # noqa: E402
-
-from s2t_gym.cli import positive_int, write_json_atomic  # noqa: E402
-from s2t_gym.data.apolloscape import load_windows, select_files  # noqa: E402
-from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
-from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
-from s2t_gym.training import (  # noqa: E402
+from s2t_gym.cli import positive_int, write_json_atomic
+from s2t_gym.data.apolloscape import load_windows, select_files
+from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.predictors.s2tnet import S2TNetPredictor
+from s2t_gym.training import (
     Recipe,
     TrainConfig,
     WindowSet,
@@ -53,6 +50,10 @@ from s2t_gym.training import (  # noqa: E402
     make_optimizer,
     optimizer_step,
 )
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "s2tnet_speed.json"
 PUBLIC = {"windows_per_s_b64": 5.0, "ms_per_window_b1": 321.0, "train_step_s_b64": 9.5}

@@ -35,14 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import machine  # noqa: E402
-
-from s2t_gym.cli import positive_int, write_json_atomic  # noqa: E402
-from s2t_gym.data.apolloscape import load_windows, select_files  # noqa: E402
-from s2t_gym.data.splits import VALIDATION_FILES  # noqa: E402
-from s2t_gym.predictors.s2tnet import S2TNetPredictor  # noqa: E402
-from s2t_gym.training import (  # noqa: E402
+from s2t_gym.cli import positive_int, write_json_atomic
+from s2t_gym.data.apolloscape import load_windows, select_files
+from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.predictors.s2tnet import S2TNetPredictor
+from s2t_gym.training import (
     Recipe,
     WindowSet,
     augmented,
@@ -51,6 +48,10 @@ from s2t_gym.training import (  # noqa: E402
     noam_rate,
     optimizer_step,
 )
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "threads.json"
 THREADS = (1, 2)

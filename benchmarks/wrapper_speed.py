@@ -22,17 +22,21 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import gymnasium as gym
-from machine import machine
 
 from s2t_gym.cli import positive_int, write_json_atomic
 from s2t_gym.data.highway import ego_action, make_highway_env
 from s2t_gym.predictors import Predictor, make_predictor, predictor_class
 from s2t_gym.predictors.learned import LearnedPredictor
 from s2t_gym.wrappers import PredictiveFeatureWrapper
+
+# The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "wrapper_speed.json"
 
