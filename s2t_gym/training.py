@@ -30,7 +30,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -531,28 +531,60 @@ def train(
 @contextlib.contextmanager
 def _run_lock(out: Path, enabled: bool) -> Iterator[None]:
     """Hold ``.<out>.lock`` for the run: a second run on the same ``out`` is refused rather
-    than writing over this one's files (the lock ends with the process that holds it)."""
+    than writing over this one's files. The lock file goes when the run ends, and so do the
+    folders made for ``out`` if the run wrote nothing into them (a run refused by its checks)."""
     if not enabled or fcntl is None:
         yield
         return
+    made = [folder for folder in (out.parent, *out.parent.parents) if not folder.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_name(f".{out.name}.lock"), "w") as handle:
+    path = out.with_name(f".{out.name}.lock")
+    try:
+        handle = _locked(path, out)
+        try:
+            # Half-written checkpoints of a run killed mid-write: no one else writes them now.
+            # ``replace_atomically`` names them .<name>.<random>.tmp; other files' are left.
+            written = re.compile(rf"\.{re.escape(out.name)}(\.state\.pt)?\.[^.]+\.tmp")
+            left = [p for p in out.parent.glob(f".{out.name}.*.tmp") if written.fullmatch(p.name)]
+            for temporary in left:
+                temporary.unlink(missing_ok=True)
+            if left:
+                logger.info(
+                    "removed %d temporary file(s) a killed run left beside %s", len(left), out
+                )
+            yield
+        finally:
+            # Removed while still held, so a run that opened it meanwhile sees it gone.
+            path.unlink(missing_ok=True)
+            handle.close()
+    finally:
+        for folder in made:  # the deepest first; one that holds anything stays, and its parents
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+
+
+def _locked(path: Path, out: Path) -> IO[str]:
+    """``path`` opened and locked, the file that is at ``path`` now (not one a finished run
+    removed after this run opened it)."""
+    while True:
+        handle = open(path, "w")
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            handle.close()
             raise ValueError(
                 f"{out}: another run is training into it now; wait for it to end or choose "
                 "another --out"
             ) from None
-        # Half-written checkpoints of a run killed mid-write: no one else writes them now.
-        # ``replace_atomically`` names them .<name>.<random>.tmp; other files' are left alone.
-        written = re.compile(rf"\.{re.escape(out.name)}(\.state\.pt)?\.[^.]+\.tmp")
-        left = [p for p in out.parent.glob(f".{out.name}.*.tmp") if written.fullmatch(p.name)]
-        for temporary in left:
-            temporary.unlink(missing_ok=True)
-        if left:
-            logger.info("removed %d temporary file(s) a killed run left beside %s", len(left), out)
-        yield
+        try:
+            current = os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            return handle
+        handle.close()
 
 
 def _train(

@@ -552,6 +552,19 @@ def test_a_run_locks_its_out_and_clears_what_a_killed_write_left(tmp_path, windo
     assert train("s2tnet", windows, None, out, config, SMALL, progress=False)["step"] == 2
     assert not any(path.exists() for path in killed)
     assert all(path.exists() for path in others)  # other files' writes, maybe in progress
+    assert not (tmp_path / ".m.pt.lock").exists()  # gone with the run that held it
+
+
+def test_a_refused_run_leaves_nothing_behind(tmp_path, windows):
+    out = tmp_path / "new" / "deeper" / "m.pt"
+    with pytest.raises(ValueError, match="both trained on and validated on"):
+        train("s2tnet", windows, windows, out, TrainConfig(steps=2, **FAST), SMALL, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "new").mkdir()
+    (tmp_path / "new" / "notes.txt").write_text("the user's")
+    with pytest.raises(ValueError, match="both trained on and validated on"):
+        train("s2tnet", windows, windows, out, TrainConfig(steps=2, **FAST), SMALL, progress=False)
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["notes.txt"]
 
 
 def test_a_run_killed_before_its_first_state_starts_afresh(tmp_path, windows, held_out, caplog):
