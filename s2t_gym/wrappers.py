@@ -35,6 +35,11 @@ OBSERVATION_KEY = "observation"
 FUTURE_KEY = "predicted_future"
 MASK_KEY = "predicted_mask"
 PREDICTION_COLOUR = (220, 30, 200)
+# highway-env features that lie in [-1, 1] whatever the observation's settings.
+UNIT_FEATURES = frozenset({"presence", "on_road", "cos_h", "sin_h", "cos_d", "sin_d"})
+# Kinematics normalises these when its config has no features_range.
+DEFAULT_RANGED_FEATURES = frozenset({"x", "y", "vx", "vy"})
+FUTURE_SECONDS = 3.0
 
 
 def _check_positive(name: str, value: object, integer: bool = False) -> None:
@@ -62,13 +67,14 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     |------------------|----------|----------------------------------------------------------|
     | observation      | (R, C)   | the wrapped env's observation (Kinematics: vehicles x    |
     |                  |          | features; a flat vector as (1, n), more axes folded into |
-    |                  |          | C), infinite bounds replaced by +-``observation_bound``  |
-    |                  |          | and values clipped to them; an image (a 3-D uint8 Box,   |
-    |                  |          | e.g. GrayscaleObservation) as it is, for a CNN to read   |
+    |                  |          | C), infinite bounds made finite (see Arguments), values  |
+    |                  |          | clipped to them and NaN read as 0; an image (a 3-D uint8 |
+    |                  |          | Box, e.g. GrayscaleObservation) as it is, for a CNN      |
     | predicted_future | (K, 12)  | x0 y0 x1 y1 .. x5 y5: each vehicle's predicted position  |
     |                  |          | 0.5, 1.0, .. 3.0 s ahead, in the ego frame now (origin   |
     |                  |          | the ego, x along its heading, y 90 degrees from x toward |
-    |                  |          | highway-env's +y), in units of ``u``, clipped to +-2 D   |
+    |                  |          | highway-env's +y), in units of ``u``, clipped to         |
+    |                  |          | +-(D + 3 s x highway-env's top speed)                    |
     | predicted_mask   | (K, 1)   | 1 for a real vehicle, 0 for an empty row (zeros)         |
 
     Rows are the K nearest other vehicles within ``D`` of the ego (straight-line distance,
@@ -104,9 +110,15 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
       ``Predictor``; ``checkpoint``: its weights when given by name (default: the shipped
       weights trained on highway-env traffic, where they exist).
     * ``num_vehicles=5``, ``max_distance=100.0``, ``normalize=True``,
-      ``score_online=True``, ``observation_bound=1.0`` (highway-env's default Kinematics
-      observation is normalised and clipped to [-1, 1]; values out of the bounds are clipped,
-      with a warning the first time).
+      ``score_online=True``.
+    * ``observation_bound=None``: the bound of the wrapped observation's features where its
+      space has none. ``None`` takes the bounds highway-env keeps (its Kinematics
+      observation normalises and clips x, y, vx, vy to [-1, 1] by default, and
+      ``presence``, ``cos_h``, ``sin_h`` lie there), and refuses an observation with
+      features it leaves unbounded (``heading``, ``long_off``, ... or any with ``normalize``
+      or ``clip`` off): give their bound here, and values beyond it are clipped (with a
+      warning the first time). NaN, which highway-env gives for a feature an object lacks
+      (an obstacle's heading in merge-v0), reads 0, with a warning the first time.
 
     ``render()`` with ``render_mode="rgb_array"`` draws the predicted futures of the K
     vehicles onto highway-env's frame.
@@ -142,7 +154,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         max_distance: float = 100.0,
         normalize: bool = True,
         score_online: bool = True,
-        observation_bound: float = 1.0,
+        observation_bound: float | None = None,
     ) -> None:
         RecordConstructorArgs.__init__(
             self,
@@ -158,12 +170,18 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         _check_highway_env(env)
         _check_positive("num_vehicles", num_vehicles, integer=True)
         _check_positive("max_distance", max_distance)
-        _check_positive("observation_bound", observation_bound)
+        if observation_bound is not None:
+            _check_positive("observation_bound", observation_bound)
         if isinstance(predictor, str):
             predictor = make_predictor(predictor, checkpoint, traffic="highway")
         elif not isinstance(predictor, Predictor):
             raise TypeError(
                 f"predictor: expected a registered name or a Predictor, got {predictor!r}"
+            )
+        elif checkpoint is not None:
+            raise TypeError(
+                f"checkpoint {checkpoint!r} is for a predictor given by name; the Predictor "
+                "object given has its weights already (load them when making it)"
             )
         if env.unwrapped.spec is not None:
             warn_if_not_trained_on(predictor, env.unwrapped.spec.id)
@@ -179,11 +197,19 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
                 f"env.observation_space: expected a Box (e.g. highway-env's Kinematics), got "
                 f"{inner}"
             )
-        self._observation_bound = float(observation_bound)
-        self._warned_clipping = False
+        self._warned_clipping = self._warned_nan = False
         # Images stay as they are, so that a policy can read them with a CNN.
         self._image = inner.dtype == np.uint8 and len(inner.shape) == 3
-        limit = 2.0 * self.max_distance / self.unit
+        if not self._image:
+            bound = observation_bound
+            if (
+                bound is None
+                and not np.isfinite(np.r_[inner.low.ravel(), inner.high.ravel()]).all()
+            ):
+                bound = _highway_env_bound(env.unwrapped.observation_type)
+            self._observation_bound = 1.0 if bound is None else float(bound)
+        # The farthest a vehicle within D can get in the 3 s forecast.
+        limit = (self.max_distance + FUTURE_SECONDS * _top_speed()) / self.unit
         self.observation_space = spaces.Dict(
             {
                 OBSERVATION_KEY: inner if self._image else self._folded_space(inner),
@@ -222,13 +248,23 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
             return np.asarray(observation, np.uint8)
         space = self._box(OBSERVATION_KEY)
         inner = np.asarray(observation, np.float32).reshape(space.shape)
+        missing = np.isnan(inner)
+        if missing.any():
+            if not self._warned_nan:
+                self._warned_nan = True
+                warnings.warn(
+                    "the env's observation holds NaN (highway-env's value for a feature an "
+                    "object lacks, e.g. an obstacle's heading): they read 0",
+                    stacklevel=4,
+                )
+            inner = np.where(missing, np.float32(0.0), inner)
         if not self._warned_clipping and ((inner < space.low) | (inner > space.high)).any():
             self._warned_clipping = True
             warnings.warn(
                 f"the env's observation holds values out of its bounds (up to "
                 f"{np.abs(inner).max():.3g}; infinite bounds read as +-observation_bound, "
-                f"{self._observation_bound}): they are clipped; keep highway-env's normalised "
-                "observation or raise observation_bound",
+                f"{self._observation_bound:g}): they are clipped; keep highway-env's "
+                "normalised observation or raise observation_bound",
                 stacklevel=4,
             )
         return np.clip(inner, space.low, space.high)
@@ -236,6 +272,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        self._frame = -1  # until this reset has succeeded
         restore_simulator_defaults()
         observation, info = self.env.reset(seed=seed, options=options)
         # A config given here or by env.unwrapped.configure(...) since the last reset may have
@@ -387,6 +424,43 @@ def _lookup(frame_ids: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndar
     row = order[position] if frame_ids.size else np.zeros(ids.size, np.int64)
     found = frame_ids[row] == ids if frame_ids.size else np.zeros(ids.size, bool)
     return row, found
+
+
+def _top_speed() -> float:
+    from highway_env.vehicle.kinematics import Vehicle
+
+    return float(Vehicle.MAX_SPEED)
+
+
+def _highway_env_bound(observation_type: Any) -> float:
+    """1.0 where highway-env keeps every feature of ``observation_type`` in [-1, 1]; else
+    a ValueError naming the features it leaves unbounded."""
+    from highway_env.envs.common.observation import (
+        KinematicObservation,
+        OccupancyGridObservation,
+    )
+
+    features = list(getattr(observation_type, "features", []))
+    if isinstance(observation_type, OccupancyGridObservation) and observation_type.clip:
+        return 1.0
+    if isinstance(observation_type, KinematicObservation):
+        ranged = set(observation_type.features_range or DEFAULT_RANGED_FEATURES)
+        clipped = ranged if observation_type.normalize and observation_type.clip else set()
+        unbounded = [f for f in features if f not in clipped | UNIT_FEATURES]
+        if not unbounded:
+            return 1.0
+        kept = (
+            f"it normalises and clips {sorted(clipped)}" if clipped else "normalize or clip is off"
+        )
+        raise ValueError(
+            f"env.observation_space: highway-env leaves the features {unbounded} of its "
+            f"{type(observation_type).__name__} unbounded ({kept}); pass observation_bound=B "
+            "to clip their values to +-B, or observe others (cos_h and sin_h for heading)"
+        )
+    raise ValueError(
+        f"env.observation_space: {type(observation_type).__name__} has infinite bounds, which "
+        "highway-env does not keep; pass observation_bound=B to clip its values to +-B"
+    )
 
 
 def _check_highway_env(env: gym.Env) -> None:

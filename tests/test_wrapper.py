@@ -151,7 +151,7 @@ def test_the_predictor_gets_the_scene_as_the_source_centres_it() -> None:
     np.testing.assert_allclose(history, window.history[0][present][order], atol=1e-4)
 
 
-def test_normalised_features_are_the_metres_over_max_distance_clipped_to_two() -> None:
+def test_normalised_features_are_the_metres_over_max_distance() -> None:
     features = {}
     for normalize in (False, True):
         env = wrapped(num_vehicles=4, max_distance=40.0, normalize=normalize)
@@ -159,8 +159,11 @@ def test_normalised_features_are_the_metres_over_max_distance_clipped_to_two() -
         for _ in range(7):
             observation, *_ = env.step(IDLE)
         features[normalize] = observation["predicted_future"]
-    assert np.abs(features[False]).max() > 1.0  # metres, not units of 40 m
-    np.testing.assert_allclose(features[True], np.clip(features[False] / 40.0, -2, 2), rtol=1e-6)
+        # As far as a vehicle 40 m away gets in 3 s at highway-env's top speed of 40 m/s.
+        limit = 160.0 / (40.0 if normalize else 1.0)
+        assert env.observation_space["predicted_future"].high.max() == limit
+    assert np.abs(features[False]).max() > 40.0  # metres, not units of 40 m; not clipped
+    np.testing.assert_allclose(features[True], features[False] / 40.0, rtol=1e-6)
 
 
 def test_no_vehicle_in_range_gives_an_empty_mask() -> None:
@@ -233,12 +236,32 @@ def test_an_image_observation_stays_an_image_that_sb3_reads_with_a_cnn() -> None
     assert isinstance(policy.features_extractor.extractors["observation"], NatureCNN)
 
 
+def test_features_highway_env_leaves_unbounded_need_a_bound() -> None:
+    ok = {"features": ["presence", "x", "y", "vx", "vy", "cos_h", "sin_h"]}
+    for kinematics, unbounded in (
+        ({"normalize": False}, "'x', 'y', 'vx', 'vy'"),  # presence stays in [0, 1]
+        ({"features": ["presence", "x", "heading", "long_off"]}, "'heading', 'long_off'"),
+        ({"clip": False}, "'x', 'y', 'vx', 'vy'"),
+    ):
+        config = {"observation": {"type": "Kinematics", **kinematics}}
+        with pytest.raises(ValueError, match=f"leaves the features \\[{unbounded}\\]") as error:
+            PredictiveFeatureWrapper(make_highway_env("highway-fast-v0", config=config))
+        assert "pass observation_bound=B" in str(error.value)
+    config = {"observation": {"type": "Kinematics", **ok}}
+    observation, _ = PredictiveFeatureWrapper(
+        make_highway_env("highway-fast-v0", config=config)
+    ).reset(seed=0)
+    assert np.abs(observation["observation"]).max() <= 1.0
+
+
 def test_observations_out_of_bounds_are_clipped_with_a_warning() -> None:
     raw = {"observation": {"type": "Kinematics", "normalize": False}}
-    env = PredictiveFeatureWrapper(make_highway_env("highway-fast-v0", config=raw))
-    with pytest.warns(UserWarning, match="out of its bounds .* they are clipped"):
+    env = PredictiveFeatureWrapper(
+        make_highway_env("highway-fast-v0", config=raw), observation_bound=30.0
+    )
+    with pytest.warns(UserWarning, match="out of its bounds .* 30\\): they are clipped"):
         observation, _ = env.reset(seed=0)
-    assert np.abs(observation["observation"]).max() == 1.0
+    assert np.abs(observation["observation"]).max() == 30.0
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # once per wrapper
         env.step(IDLE)
@@ -335,10 +358,55 @@ def test_misuse_is_a_clear_error() -> None:
         wrapped(num_vehicles=0)
     with pytest.raises(ValueError, match="max_distance: expected a positive finite number"):
         wrapped(max_distance=float("inf"))
-    with pytest.raises(ValueError, match="unknown predictor 'cvv'.*Did you mean 'cv'"):
+    with pytest.raises(
+        ValueError, match="unknown predictor 'cvv'.*Did you mean 'cv'.* own process"
+    ):
         wrapped(predictor="cvv")
     with pytest.raises(ResetNeeded):
         wrapped().step(IDLE)
+    with pytest.raises(TypeError, match="checkpoint 'highway' is for a predictor given by name"):
+        wrapped(predictor=ConstantVelocity(), checkpoint="highway")
+    env = wrapped(num_vehicles=3)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="changed the env's observation space"):
+        env.reset(options={"config": {"observation": {"type": "Kinematics", "vehicles_count": 8}}})
+    with pytest.raises(ResetNeeded):  # not an error from deep in the simulator
+        env.step(IDLE)
+
+
+def test_nan_features_read_zero_with_a_warning() -> None:
+    # merge-v0's obstacle is a road object: no heading, so highway-env observes NaN for it.
+    features = ["presence", "x", "y", "vx", "vy", "heading"]
+    config = {"observation": {"type": "Kinematics", "features": features}}
+    merge = make_highway_env("merge-v0", config=config)
+    raw = []  # what highway-env observed, step by step
+    seen = gym.wrappers.TransformObservation(merge, lambda o: raw.append(o) or o, None)
+    env = PredictiveFeatureWrapper(seen, observation_bound=4.0)
+    observation, _ = env.reset(seed=0)
+    with pytest.warns(UserWarning, match="holds NaN .* they read 0"):
+        for _ in range(12):
+            observation, *_ = env.step(IDLE)
+            assert env.observation_space.contains(observation)
+    assert np.isnan(raw[-1]).any() and np.array_equal(
+        observation["observation"], np.nan_to_num(raw[-1])
+    )
+
+
+def test_a_user_s_traffic_settings_survive_reset() -> None:
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    default = IDMVehicle.DISTANCE_WANTED
+    env = PredictiveFeatureWrapper(make_highway_env("intersection-v0"))
+    env.reset(seed=0)  # intersection-v0 sets its own DISTANCE_WANTED of 7 m
+    assert IDMVehicle.DISTANCE_WANTED == 7
+    try:
+        wrapped().reset(seed=0)  # undoes intersection-v0's
+        assert IDMVehicle.DISTANCE_WANTED == default
+        IDMVehicle.DISTANCE_WANTED = 25.0  # a user's
+        wrapped().reset(seed=0)
+        assert IDMVehicle.DISTANCE_WANTED == 25.0
+    finally:
+        IDMVehicle.DISTANCE_WANTED = default
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -396,6 +464,11 @@ def test_weights_of_another_scenario_are_flagged() -> None:
     s2tnet = make_predictor("s2tnet", traffic="highway")
     with pytest.warns(UserWarning, match="trained on highway-fast-v0 traffic, not roundabout"):
         PredictiveFeatureWrapper(make_highway_env("roundabout-v0"), s2tnet)
+    for name, hint in (("s2tnet", True), ("grip", False)):  # only S2TNet ships mixed weights
+        with pytest.warns(UserWarning, match="not roundabout") as caught:
+            PredictiveFeatureWrapper(make_highway_env("roundabout-v0"), name)
+        flagged = [str(w.message) for w in caught if "not roundabout" in str(w.message)]
+        assert ("ships `highway-mix`" in flagged[0]) is hint
     highway_fast, roundabout = (
         make_highway_env("highway-fast-v0"),
         make_highway_env("roundabout-v0"),

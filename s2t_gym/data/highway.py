@@ -63,8 +63,9 @@ _CLOCK_TOLERANCE = 1e-9
 
 # intersection-v0 sets these IDMVehicle class attributes on reset and never restores them,
 # which would change every later scenario of the process. Restoring the import-time values
-# before each reset keeps a recording independent of what the process ran before.
-_IDM_CLASS_ATTRIBUTES = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
+# before each reset keeps a recording independent of what the process ran before; values
+# set otherwise (a user's own traffic settings) are left alone.
+_INTERSECTION_IDM = {"DISTANCE_WANTED": 7, "COMFORT_ACC_MAX": 6, "COMFORT_ACC_MIN": -3}
 
 
 def _idm_class() -> type:
@@ -73,7 +74,7 @@ def _idm_class() -> type:
     return IDMVehicle
 
 
-_IDM_DEFAULTS = {name: getattr(_idm_class(), name) for name in _IDM_CLASS_ATTRIBUTES}
+_IDM_DEFAULTS = {name: getattr(_idm_class(), name) for name in _INTERSECTION_IDM}
 
 
 class SimulatorClockError(RuntimeError):
@@ -81,9 +82,12 @@ class SimulatorClockError(RuntimeError):
 
 
 def restore_simulator_defaults() -> None:
-    """Undo class-level settings a previous scenario left in highway-env (call before reset)."""
-    for name, value in _IDM_DEFAULTS.items():
-        setattr(_idm_class(), name, value)
+    """Undo the class-level settings intersection-v0 leaves in highway-env (call before
+    reset); any other values of them are a user's, and stay."""
+    idm = _idm_class()
+    if all(getattr(idm, name) == value for name, value in _INTERSECTION_IDM.items()):
+        for name, value in _IDM_DEFAULTS.items():
+            setattr(idm, name, value)
 
 
 def highway_config(
@@ -355,10 +359,13 @@ def warn_if_not_trained_on(predictor: object, scenario: str) -> None:
     if not files or scenario in scenarios:
         return
     learned = f"{', '.join(scenarios)} traffic" if scenarios else f"other traffic ({files[0]}, ...)"
+    name = getattr(predictor, "name", "predictor")
+    shipped = getattr(predictor, "shipped_datasets", None)
+    mix = callable(shipped) and "highway-mix" in shipped()
     warnings.warn(
-        f"the {getattr(predictor, 'name', 'predictor')} weights were trained on {learned}, "
-        f"not {scenario}'s, where they may predict worse than constant velocity; pass weights "
-        f"trained on it (S2TNet ships `highway-mix`, see the README) or make them with "
+        f"the {name} weights were trained on {learned}, not {scenario}'s, where they may "
+        "predict worse than constant velocity; pass weights trained on it"
+        f"{f' ({name} ships `highway-mix`, see the README)' if mix else ''} or make them with "
         f"`s2t-gym record --scenario {scenario}` and `s2t-gym train`",
         stacklevel=3,
     )

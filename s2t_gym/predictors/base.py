@@ -183,7 +183,10 @@ def predictor_class(name: str) -> type[Predictor]:
     close = difflib.get_close_matches(name, _REGISTRY, n=1)
     hint = f" Did you mean {close[0]!r}?" if close else ""
     raise ValueError(
-        f"unknown predictor {name!r}; registered: {', '.join(registered_predictors())}.{hint}"
+        f"unknown predictor {name!r}; registered: {', '.join(registered_predictors())}.{hint} "
+        "A registration holds in its own process only: where envs run in worker processes "
+        "(SubprocVecEnv, AsyncVectorEnv), name the class as 'package.module:Class' or pass "
+        "the Predictor object"
     )
 
 
