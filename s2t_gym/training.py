@@ -648,7 +648,8 @@ def _train(
     optimizer = make_optimizer(model, config)
     summary: dict[str, Any] = {"best": None, "best_step": None, "history": []}
     step = 0
-    d_model = int(getattr(model_config, "d_model", 32))
+    width = getattr(model_config, "d_model", None)
+    d_model = int(width or 1)  # unused by the constant schedule
     if resume and state_path.is_file():
         state = load_checkpoint_file(
             state_path, "training state to resume from", "delete it to start the run afresh"
@@ -712,6 +713,12 @@ def _train(
         step, summary = state["step"], state["summary"]
         logger.info("resuming %s from step %d", state_path, step)
 
+    if config.schedule == "noam" and width is None:
+        raise ValueError(
+            f"schedule 'noam' scales the rate by the model's width d_model, which "
+            f"{type(model_config).__name__} has not; train {cls.name} with schedule "
+            "'constant' (--schedule constant --lr RATE) or its recipe (--recipe apolloscape)"
+        )
     trained: nn.Module = model
     if distributed:
         ids = [device.index] if device.type == "cuda" else None

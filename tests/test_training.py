@@ -646,6 +646,11 @@ def test_settings_that_would_train_backwards_are_refused(setting, message):
         TrainConfig(**setting)
 
 
+def test_the_noam_schedule_needs_a_model_width(tmp_path, windows):
+    with pytest.raises(ValueError, match="which GripConfig has not; train grip with schedule"):
+        train("grip", windows, None, tmp_path / "m.pt", TrainConfig(steps=1), progress=False)
+
+
 def test_resume_from_a_state_older_than_a_config_field(tmp_path, windows):
     """A run saved before a config field existed resumes with that field at its default."""
     out = tmp_path / "m.pt"

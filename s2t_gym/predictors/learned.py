@@ -8,7 +8,8 @@ A learned predictor names a model class and its config dataclass. The model maps
     ->            (B, N, 6, 2) float32  future x, y in the same (centred) frame
 
 A checkpoint is a dict ``{"predictor": name, "config": asdict(config), "model": state_dict,
-...}``; training adds its optimizer, step and RNG states so a run can resume. Shipped
+...}``; training writes its optimizer and step beside it (``<out>.state.pt``), so that a run
+can resume (its randomness is a function of seed, step and rank, so no RNG state). Shipped
 weights live in ``s2t_gym/predictors/weights/<name>_<dataset>.pt`` (``apolloscape`` is the
 default; ``load("highway")`` picks weights trained on highway-env traffic).
 """
