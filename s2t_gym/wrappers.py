@@ -206,7 +206,7 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
                 bound is None
                 and not np.isfinite(np.r_[inner.low.ravel(), inner.high.ravel()]).all()
             ):
-                bound = _highway_env_bound(env.unwrapped.observation_type)
+                bound = _highway_env_bound(highway_base(env).observation_type)
             self._observation_bound = 1.0 if bound is None else float(bound)
         # The farthest a vehicle within D can get in the 3 s forecast.
         limit = (self.max_distance + FUTURE_SECONDS * _top_speed()) / self.unit
