@@ -21,15 +21,10 @@ from pathlib import Path
 import torch
 
 from s2t_gym.cli import write_json_atomic
-from s2t_gym.data.apolloscape import (
-    load_windows,
-    make_test_windows,
-    read_sequence,
-    test_file,
-    train_files,
-)
+from s2t_gym.data.apolloscape import load_windows, read_sequence, test_file, train_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.data.windows import make_test_windows
 from s2t_gym.metrics import CATEGORY_TYPES
 from s2t_gym.predictors.frames import heading_offset
 

@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 
 from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
-from s2t_gym.data.highway import check_scenario, record_episodes, write_sequence
+from s2t_gym.data.apolloscape import write_sequence
+from s2t_gym.data.highway import check_scenario, record_episodes
 from s2t_gym.envs import PredictionEnv
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import make_predictor

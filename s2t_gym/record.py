@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from s2t_gym.cli import nonnegative_int, positive_int, window_frames
+from s2t_gym.data.apolloscape import write_sequence
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
@@ -18,7 +19,6 @@ from s2t_gym.data.highway import (
     check_ego_actions,
     highway_config,
     record_episodes,
-    write_sequence,
 )
 from s2t_gym.data.scenes import WINDOW_STEPS
 

@@ -17,8 +17,9 @@ import os
 import numpy as np
 
 from s2t_gym.atomic import write_text_atomic
-from s2t_gym.data.apolloscape import make_test_windows, read_sequence
+from s2t_gym.data.apolloscape import read_sequence
 from s2t_gym.data.scenes import HISTORY_STEPS, SceneBatch
+from s2t_gym.data.windows import make_test_windows
 from s2t_gym.predictors.base import Predictor
 
 COORDINATE_FORMAT = "%.3f"

@@ -27,7 +27,14 @@ from s2t_gym.data.highway import (
     vehicle_state,
     warn_if_not_trained_on,
 )
-from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
+from s2t_gym.data.scenes import (
+    CATEGORY,
+    FUTURE_STEPS,
+    HEADING,
+    HISTORY_STEPS,
+    NUM_FEATURES,
+    scene_centre,
+)
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors.base import Predictor, make_predictor
 
@@ -314,11 +321,12 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._frame += 1
         self._frames.append((ids, state, category))
         ego = next(i for i, v in enumerate(vehicles) if v is base.vehicle)
-        ego_xy, heading = state[ego, :2], state[ego, 4]
+        ego_xy, heading = state[ego, :2], state[ego, HEADING]
 
-        # The learned predictors were trained on scenes centred this way; they are not
-        # invariant to where the origin lies.
-        centre = state[:, :2].mean(axis=0)
+        # Centred as the sources centre their scenes (the learned predictors were trained on
+        # those and are not invariant to where the origin lies): the agents present at this
+        # scene's last history frame are the vehicles on the road now.
+        centre = scene_centre(state[None, :, None, :2], np.ones((1, len(ids), 1), bool))[0]
         history, mask = self._history(ids, centre)  # (M, 6, 6), (M, 6)
         local = self.predictor.predict(
             {"history": history[None], "history_mask": mask[None], "category": category[None]}
@@ -362,9 +370,10 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         first = HISTORY_STEPS - len(self._frames)
         for t, (frame_ids, state, category) in enumerate(self._frames, start=first):
             row, found = _lookup(frame_ids, ids)
-            history[found, t, :2] = state[row[found], :2] - centre
-            history[found, t, 2:5] = state[row[found], 2:5]
-            history[found, t, 5] = category[row[found]]
+            observed = state[row[found]]  # (k, 5): the features before CATEGORY, in order
+            observed[:, :2] -= centre
+            history[found, t, :CATEGORY] = observed
+            history[found, t, CATEGORY] = category[row[found]]
             mask[found, t] = True
         return history, mask
 

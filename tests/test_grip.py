@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from s2t_gym.data.apolloscape import load_windows, make_windows, read_sequence, select_files
+from s2t_gym.data.apolloscape import load_windows, read_sequence, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.data.windows import make_windows
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity, make_predictor, registered_predictors
 from s2t_gym.predictors.frames import turn_headings

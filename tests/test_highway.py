@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from s2t_gym.data.apolloscape import make_windows, read_sequence
+from s2t_gym.data.apolloscape import format_sequence, read_sequence, write_sequence
 from s2t_gym.data.highway import (
     SCENARIOS,
     SimulatorClock,
@@ -17,15 +17,14 @@ from s2t_gym.data.highway import (
     VehicleTracker,
     check_ego_actions,
     check_scenario,
-    format_sequence,
     highway_config,
     make_highway_env,
     record_episode,
     record_episodes,
     vehicle_state,
-    write_sequence,
 )
 from s2t_gym.data.scenes import FRAME_SECONDS
+from s2t_gym.data.windows import make_windows
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import make_predictor
 
@@ -186,7 +185,8 @@ def test_recording_does_not_depend_on_earlier_scenarios() -> None:
 def test_recording_is_identical_in_another_process() -> None:
     code = (
         "import sys\n"
-        "from s2t_gym.data.highway import format_sequence, record_episode\n"
+        "from s2t_gym.data.apolloscape import format_sequence\n"
+        "from s2t_gym.data.highway import record_episode\n"
         "sys.stdout.write(format_sequence(record_episode('merge-v0', seed=4, max_frames=12)))\n"
     )
     other = subprocess.run(

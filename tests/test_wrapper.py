@@ -15,9 +15,9 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from s2t_gym.data.apolloscape import make_windows
 from s2t_gym.data.highway import SCENARIOS, make_highway_env, record_episode
 from s2t_gym.data.scenes import FUTURE_STEPS, HISTORY_STEPS
+from s2t_gym.data.windows import make_windows
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import make_predictor
 from s2t_gym.predictors.constant_velocity import ConstantVelocity

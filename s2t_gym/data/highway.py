@@ -31,19 +31,16 @@ from __future__ import annotations
 
 import difflib
 import math
-import os
 import warnings
 from collections.abc import Iterator, Mapping
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.registration import load_env_creator
 
-from s2t_gym.atomic import write_text_atomic
-from s2t_gym.data.apolloscape import Sequence
-from s2t_gym.data.scenes import BIG_VEHICLE, FRAME_SECONDS, SMALL_VEHICLE
+from s2t_gym.data.scenes import BIG_VEHICLE, FRAME_SECONDS, HEADING, LENGTH, SMALL_VEHICLE, WIDTH
+from s2t_gym.data.sequence import Sequence
 
 if TYPE_CHECKING:
     from highway_env.envs.common.abstract import AbstractEnv
@@ -238,13 +235,17 @@ class VehicleTracker:
 
 
 def vehicle_state(vehicles: list[Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 5) float64 x, y, length, width, heading and (M,) int64 category of ``vehicles``."""
+    """(M, 5) float64 x, y, length, width, heading and (M,) int64 category of ``vehicles``.
+
+    The state's columns are the history features but the category, in their order (``X`` ..
+    ``HEADING`` of ``s2t_gym.data.scenes``).
+    """
     state = np.empty((len(vehicles), 5), np.float64)
     for i, vehicle in enumerate(vehicles):
         x, y = vehicle.position
         state[i] = (x, y, vehicle.LENGTH, vehicle.WIDTH, vehicle.heading)
-    state[:, 4] = (state[:, 4] + math.pi) % (2 * math.pi) - math.pi
-    category = np.where(state[:, 2] >= BIG_VEHICLE_LENGTH, BIG_VEHICLE, SMALL_VEHICLE)
+    state[:, HEADING] = (state[:, HEADING] + math.pi) % (2 * math.pi) - math.pi
+    category = np.where(state[:, LENGTH] >= BIG_VEHICLE_LENGTH, BIG_VEHICLE, SMALL_VEHICLE)
     return state, category.astype(np.int64)
 
 
@@ -262,6 +263,11 @@ def check_ego_actions(scenario: str) -> str:
             f"{', '.join(SCENARIOS)}"
         )
     return scenario
+
+
+def _check_ego_policy(policy: str) -> None:
+    if policy not in EGO_POLICIES:
+        raise ValueError(f"ego_policy: expected one of {', '.join(EGO_POLICIES)}, got {policy!r}")
 
 
 def highway_base(env: gym.Env) -> AbstractEnv:
@@ -282,8 +288,7 @@ def ego_action(env: gym.Env, policy: str = "headway") -> int:
         )
     if policy == "idle":
         return int(actions["IDLE"])
-    if policy != "headway":
-        raise ValueError(f"ego_policy: expected one of {', '.join(EGO_POLICIES)}, got {policy!r}")
+    _check_ego_policy(policy)  # "headway" from here on
     ego = base.vehicle
     front, _ = base.road.neighbour_vehicles(ego, ego.lane_index)
     if front is not None and ego.speed > 0:
@@ -335,9 +340,9 @@ class TrafficRecorder:
             object_id=ids,
             object_type=category,
             position=state[:, :2],
-            length=state[:, 2],
-            width=state[:, 3],
-            heading=state[:, 4],
+            length=state[:, LENGTH],
+            width=state[:, WIDTH],
+            heading=state[:, HEADING],
         )
 
 
@@ -385,10 +390,7 @@ def record_episode(
 
     ``env`` reuses an env made by ``make_highway_env`` (the other settings are then its own).
     """
-    if ego_policy not in EGO_POLICIES:
-        raise ValueError(
-            f"ego_policy: expected one of {', '.join(EGO_POLICIES)}, got {ego_policy!r}"
-        )
+    _check_ego_policy(ego_policy)
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"max_frames: expected a positive integer or None, got {max_frames}")
     owned = env is None
@@ -426,32 +428,3 @@ def record_episodes(
             yield record_episode(scenario, seed + index, env=env, **kwargs)
     finally:
         env.close()
-
-
-def format_sequence(sequence: Sequence) -> str:
-    """The sequence as ApolloScape text: ``frame object type x y z length width height heading``.
-
-    Rows are sorted by frame then object; z and height are 0 (highway-env is flat); values
-    have the dataset's 3 decimals.
-    """
-    order = np.lexsort((sequence.object_id, sequence.frame_id))
-    lines = [
-        f"{f} {o} {t} {x:.3f} {y:.3f} 0.000 {length:.3f} {width:.3f} 0.000 {h:.3f}\n"
-        for f, o, t, (x, y), length, width, h in zip(
-            sequence.frame_id[order].tolist(),
-            sequence.object_id[order].tolist(),
-            sequence.object_type[order].tolist(),
-            sequence.position[order].tolist(),
-            sequence.length[order].tolist(),
-            sequence.width[order].tolist(),
-            sequence.heading[order].tolist(),
-            strict=True,
-        )
-    ]
-    # "-0.000" and "0.000" would make otherwise equal recordings differ byte for byte.
-    return "".join(lines).replace("-0.000", "0.000")
-
-
-def write_sequence(sequence: Sequence, path: str | os.PathLike[str]) -> Path:
-    """Write ``sequence`` as an ApolloScape file (atomically) that ``read_sequence`` loads."""
-    return write_text_atomic(path, format_sequence(sequence))

@@ -3,8 +3,9 @@
 Axis order everywhere: ``(batch, agents, time, features)``, written ``(B, N, T, F)``.
 A *scene* (or *window*) is ``HISTORY_STEPS`` observed frames followed by ``FUTURE_STEPS``
 frames to predict, at 2 Hz. Agent slots are padded; every array with holes has a boolean
-mask. Positions are centred: ``global_xy = local_xy + offset[b]``, with the offset kept in
-float64 so that predictions map back to global coordinates exactly.
+mask. Positions are centred on the scene (``scene_centre``): ``global_xy = local_xy +
+offset[b]``, with the offset kept in float64 so that predictions map back to global
+coordinates exactly.
 
 History features, in this order (see ``FEATURES``): x, y (m, centred), length, width (m),
 heading (rad), category (1 small vehicle, 2 big vehicle, 3 pedestrian, 4 cyclist, 5 others).
@@ -32,6 +33,8 @@ NUM_FEATURES = len(FEATURES)
 
 SMALL_VEHICLE, BIG_VEHICLE, PEDESTRIAN, CYCLIST, OTHERS = 1, 2, 3, 4, 5
 CATEGORIES = (SMALL_VEHICLE, BIG_VEHICLE, PEDESTRIAN, CYCLIST, OTHERS)
+NUM_CATEGORY_VALUES = max(CATEGORIES) + 1
+"""Category values 0 (padding) .. 5 (others)."""
 
 _PER_SCENE_FIELDS = ("frame_id", "offset", "source")
 
@@ -199,3 +202,24 @@ class SceneBatch:
         """Drop trailing padding slots that no scene of the batch uses."""
         used = int(self.agent_mask.sum(axis=1).max()) if self.batch_size else 0
         return self.pad_agents(max(used, 1))
+
+
+def scene_centre(history_xy: np.ndarray, history_mask: np.ndarray) -> np.ndarray:
+    """(B, 2) float64 centres of scenes: the ``offset`` their positions are centred on.
+
+    The mean x, y of the agents present at the last history frame; a scene with none there
+    takes the mean of all its observed positions, and a scene with none at all 0, 0.
+    ``history_xy`` (B, N, T, 2) float64 global positions, ``history_mask`` (B, N, T) bool.
+    """
+    present = history_mask[:, :, -1]  # (B, N)
+    centre = np.zeros((history_xy.shape[0], 2))
+    count = present.sum(axis=1)
+    has_any = count > 0
+    total = (history_xy[:, :, -1] * present[:, :, None]).sum(axis=1)  # (B, 2)
+    centre[has_any] = total[has_any] / count[has_any, None]
+    fallback = ~has_any
+    if fallback.any():
+        seen = history_mask[fallback]  # (F, N, T)
+        total = (history_xy[fallback] * seen[..., None]).sum(axis=(1, 2))  # (F, 2)
+        centre[fallback] = total / np.maximum(seen.sum(axis=(1, 2)), 1)[:, None]
+    return centre

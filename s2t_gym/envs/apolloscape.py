@@ -9,15 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from s2t_gym.data.apolloscape import (
-    make_test_windows,
-    make_windows,
-    read_sequence,
-    select_files,
-    test_file,
-)
+from s2t_gym.data.apolloscape import read_sequence, select_files, test_file
 from s2t_gym.data.scenes import CATEGORIES, WINDOW_STEPS, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
+from s2t_gym.data.windows import make_test_windows, make_windows
 from s2t_gym.envs.config import PredictionConfig, check_int
 from s2t_gym.envs.source import EpisodeTooShort
 

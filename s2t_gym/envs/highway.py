@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 
-from s2t_gym.data.apolloscape import make_windows
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
@@ -37,6 +36,7 @@ from s2t_gym.data.highway import (
     record_episode,
 )
 from s2t_gym.data.scenes import BIG_VEHICLE, SMALL_VEHICLE, WINDOW_STEPS, SceneBatch
+from s2t_gym.data.windows import make_windows
 from s2t_gym.envs.config import PredictionConfig, check_int
 
 MAX_ATTEMPTS = 20

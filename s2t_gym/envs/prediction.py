@@ -12,10 +12,10 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from s2t_gym.data.scenes import (
-    CATEGORIES,
     FEATURES,
     FUTURE_STEPS,
     HISTORY_STEPS,
+    NUM_CATEGORY_VALUES,
     NUM_FEATURES,
     SceneBatch,
 )
@@ -28,8 +28,6 @@ SIZE_LIMIT = 100.0
 """Bound (m) on an agent's observed length and width."""
 HEADING_LIMIT = 2 * math.pi
 """Bound (rad) on |heading|; sources give headings in about [-pi, pi]."""
-NUM_CATEGORY_VALUES = max(CATEGORIES) + 1
-"""Category values 0 (padding) .. 5 (others)."""
 RESET_OPTIONS = ("episode",)
 
 
@@ -172,7 +170,9 @@ class PredictionEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self.render_mode = render_mode
         n, limit = self.config.max_agents, self.config.position_limit
         low = np.array([-limit, -limit, 0, 0, -HEADING_LIMIT, 0], np.float32)
-        high = np.array([limit, limit, SIZE_LIMIT, SIZE_LIMIT, HEADING_LIMIT, max(CATEGORIES)])
+        high = np.array(
+            [limit, limit, SIZE_LIMIT, SIZE_LIMIT, HEADING_LIMIT, NUM_CATEGORY_VALUES - 1]
+        )
         observation_space = spaces.Dict(
             {
                 "history": spaces.Box(
