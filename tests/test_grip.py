@@ -16,12 +16,11 @@ from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.data.windows import make_windows
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity, make_predictor, registered_predictors
-from s2t_gym.predictors.frames import turn_headings
+from s2t_gym.predictors.frames import displacement_features, turn_headings
 from s2t_gym.predictors.grip import (
     Grip,
     GripConfig,
     GripPredictor,
-    displacement_features,
     neighbour_graph,
 )
 from s2t_gym.predictors.learned import rotate_history, rotate_xy

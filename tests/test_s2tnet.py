@@ -20,7 +20,13 @@ from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.evaluation import evaluate
 from s2t_gym.predictors import learned, make_predictor, registered_predictors
 from s2t_gym.predictors.constant_velocity import ConstantVelocity
-from s2t_gym.predictors.frames import agent_frame, heading_offset, to_agent, turn_headings
+from s2t_gym.predictors.frames import (
+    agent_frame,
+    constant_velocity,
+    heading_offset,
+    to_agent,
+    turn_headings,
+)
 from s2t_gym.predictors.s2tnet import (
     MultiHeadAttention,
     S2TNet,
@@ -28,7 +34,6 @@ from s2t_gym.predictors.s2tnet import (
     S2TNetPredictor,
     SeparableConvolution,
     TemporalConvolution,
-    constant_velocity,
 )
 
 torch.set_num_threads(1)

@@ -1,14 +1,16 @@
-"""Each agent's own frame: x along its motion, y to its left; and the frame of headings.
+"""Each agent's own frame: x along its motion, y to its left; the frame of headings; and the
+motion both models read from a history (displacements, constant velocity).
 
 Predicting in this frame makes one learned rule ("slow down a little", "keep turning") hold
-in every direction. M agents; vectors carry their x, y in the last axis.
+in every direction. B scenes, N agent slots, T frames, F features, M agents; vectors carry
+their x, y in the last axis.
 """
 
 from __future__ import annotations
 
 import torch
 
-from s2t_gym.data.scenes import HEADING
+from s2t_gym.data.scenes import FUTURE_STEPS, HEADING, HISTORY_STEPS
 
 
 def agent_frame(cv: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
@@ -54,6 +56,34 @@ def mean_velocity(
     (last - first observed position) / frames between them; zero for an agent seen once."""
     span = (last - first).clamp(min=1)[..., None]
     return torch.where((last > first)[..., None], (last_xy - first_xy) / span, 0.0)
+
+
+def displacement_features(history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
+    """(B, N, T, F), (B, N, T) bool -> (B, N, T, 2) step from the previous frame.
+
+    Zero at the first frame and wherever this or the previous frame is missing.
+    """
+    xy = history[..., :2]  # (B, N, T, 2)
+    both = (history_mask[:, :, 1:] & history_mask[:, :, :-1]).unsqueeze(-1)  # (B, N, T-1, 1)
+    step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
+    return torch.cat([torch.zeros_like(step[:, :, :1]), step], dim=2)  # (B, N, T, 2)
+
+
+def constant_velocity(
+    history: torch.Tensor, history_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Constant velocity as ``ConstantVelocity``: (B, N, 6, 2) future, (B, N, 2) velocity, last xy.
+
+    The velocity is (last - first observed position) / frames between them.
+    """
+    seen = history_mask.any(dim=2)  # (B, N)
+    first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
+    velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
+    ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(
+        1, FUTURE_STEPS + 1, device=history.device
+    )  # (B, N, 6)
+    future = last_xy[:, :, None] + velocity[:, :, None] * ahead[..., None]  # (B, N, 6, 2)
+    return torch.where(seen[..., None, None], future, 0.0), velocity, last_xy
 
 
 def heading_offset(

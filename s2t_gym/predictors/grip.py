@@ -48,7 +48,8 @@ grid, and a half-turn keeps it), and average the scene and its half-turn.
 Padding never reaches a real agent: padded slots have no edges, normalisation statistics
 count real agents only, and padded outputs are zeroed after every layer.
 
-Shape legend: B scenes, N agent slots, T history steps, C channels, K graph hops,
+Shape legend: B scenes, N agent slots, T history steps, F scene features, C channels,
+K graph hops (in the temporal convolution: its kernel's frames), E category embedding,
 R agents of the batch present at the last history frame, S future steps.
 """
 
@@ -71,8 +72,8 @@ from s2t_gym.data.scenes import (
 )
 from s2t_gym.predictors.frames import (
     agent_frame,
-    first_and_last_observed,
-    mean_velocity,
+    constant_velocity,
+    displacement_features,
     to_agent,
     to_scene,
     turn_headings,
@@ -145,17 +146,6 @@ class GripConfig:
         return 4 if self.published else 7 + self.category_embedding
 
 
-def displacement_features(history: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
-    """(B, N, T, F), (B, N, T) bool -> (B, N, T, 2) step from the previous frame.
-
-    Zero at the first frame and wherever this or the previous frame is missing.
-    """
-    xy = history[..., :2]  # (B, N, T, 2)
-    both = (history_mask[:, :, 1:] & history_mask[:, :, :-1]).unsqueeze(-1)  # (B, N, T-1, 1)
-    step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
-    return torch.cat([torch.zeros_like(step[:, :, :1]), step], dim=2)  # (B, N, T, 2)
-
-
 def neighbour_graph(
     position: torch.Tensor,
     present: torch.Tensor,
@@ -179,7 +169,7 @@ def neighbour_graph(
     n = position.shape[1]
     eye = torch.eye(n, dtype=torch.bool, device=position.device)
     close = torch.cdist(position, position) < distance  # (B, N, N)
-    edges = close & present[:, :, None] & present[:, None, :]
+    edges = close & present[:, :, None] & present[:, None, :]  # (B, N, N)
     reach = (eye & real[:, :, None]) | edges  # (B, N, N) within one hop
     link = reach.float()
     hop = torch.full(reach.shape, max_hop + 1, dtype=torch.long, device=position.device)
@@ -264,7 +254,8 @@ class TemporalConvolution(nn.Module):
         x = torch.relu(self.norm_in(x, mask))
         half = self.kernel // 2
         padded = nn.functional.pad(x, (0, 0, half, half))  # (B, N, T + K - 1, C)
-        windows = torch.cat([padded[:, :, k : k + t] for k in range(self.kernel)], -1)
+        shifted = [padded[:, :, k : k + t] for k in range(self.kernel)]  # K x (B, N, T, C)
+        windows = torch.cat(shifted, dim=-1)  # (B, N, T, K*C)
         return self.norm_out(self.conv(windows), mask)  # (B, N, T, C)
 
 
@@ -370,7 +361,7 @@ class Grip(nn.Module):
                 torch.sin(heading) * present,
                 present,
                 history[..., LENGTH : WIDTH + 1] * present,
-                embedded[:, :, None].expand(-1, -1, history.shape[2], -1),
+                embedded[:, :, None].expand(-1, -1, history.shape[2], -1),  # (B, N, T, E)
             ]
         return torch.cat(parts, dim=-1)  # (B, N, T, C_in)
 
@@ -422,8 +413,7 @@ class Grip(nn.Module):
                 graph = fixed * importance  # (B, K, N, N)
             x = block(x, graph, mask)  # (B, N, T, C)
 
-        first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
-        velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
+        _, velocity, last_xy = constant_velocity(history, history_mask)  # (B, N, 2) each
         # Decode only agents present at the last frame, the ones scored (as published).
         displacement = step[present]  # (R, T, 2)
         start = velocity[present] if self.config.start_at_cv else displacement[:, -1]  # (R, 2)
@@ -437,10 +427,10 @@ class Grip(nn.Module):
             [decoder(encoded, start, FUTURE_STEPS) for decoder in self.decoders]
         ).mean(dim=0)  # (R, S, 2)
         if self.config.agent_frame:
-            steps = to_scene(steps, axis)
+            steps = to_scene(steps, axis)  # (R, S, 2)
 
         last_xy = last_xy[:, :, None]  # (B, N, 1, 2)
-        future = history.new_zeros(b, n, FUTURE_STEPS, 2)
+        future = history.new_zeros(b, n, FUTURE_STEPS, 2)  # (B, N, S, 2)
         future[present] = steps.cumsum(dim=1)
         return (future + last_xy) * real[:, :, None, None].to(history.dtype)  # (B, N, S, 2)
 

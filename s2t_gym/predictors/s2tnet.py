@@ -34,7 +34,8 @@ Departures from the public implementation, each for a reason:
   test time), then runs one parallel causal pass with gradients, which computes the same.
 
 Shape legend: B scenes, N agent slots, T frames, C channels (d_model), H heads, M agents
-to predict, F input features.
+to predict, F input features, L decoder positions; in attention, S sequences (B*T frames or
+M agents) of L queries over K keys; in the convolutions, K kernel frames.
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ from torch import nn
 from s2t_gym.data.scenes import CATEGORY, FUTURE_STEPS, HEADING, HISTORY_STEPS, LENGTH, WIDTH
 from s2t_gym.predictors.frames import (
     agent_frame,
-    first_and_last_observed,
-    mean_velocity,
+    constant_velocity,
+    displacement_features,
     to_agent,
     to_scene,
     turn_headings,
@@ -64,6 +65,16 @@ from s2t_gym.predictors.learned import LearnedPredictor
 from s2t_gym.predictors.tracks import join_tracks
 
 NUM_CATEGORIES = 5
+# The per-frame layout of ``history_features``: x, y, velocity x, y and the observed flag
+# (the "coordinates" features), then with "all" length, width, cos and sin of the heading
+# (the shape features) and the category one-hot.
+FEATURE_XY = slice(0, 2)
+FEATURE_VELOCITY = slice(2, 4)
+FEATURE_OBSERVED = slice(4, 5)
+NUM_COORDINATE_FEATURES = 5
+NUM_SHAPE_FEATURES = 4
+# The decoder reads each step and the CV velocity, x and y each.
+NUM_DECODER_INPUTS = 4
 
 
 @dataclass
@@ -154,12 +165,14 @@ class S2TNetConfig:
 
     @property
     def num_features(self) -> int:
-        return 5 if self.features == "coordinates" else 5 + 4 + NUM_CATEGORIES
+        if self.features == "coordinates":
+            return NUM_COORDINATE_FEATURES
+        return NUM_COORDINATE_FEATURES + NUM_SHAPE_FEATURES + NUM_CATEGORIES
 
 
 def sinusoid_encoding(length: int, channels: int) -> torch.Tensor:
     """(length, channels) sinusoidal positional encodings (the paper's eq. 15-16)."""
-    position = torch.arange(length, dtype=torch.float32)[:, None]
+    position = torch.arange(length, dtype=torch.float32)[:, None]  # (length, 1)
     rate = torch.exp(
         torch.arange(0, channels, 2, dtype=torch.float32) * (-math.log(1e4) / channels)
     )
@@ -178,13 +191,11 @@ def history_features(
     observed flag; with "all" also length, width, cos/sin heading and the category one-hot.
     """
     observed = history_mask.to(history.dtype)[..., None]  # (B, N, T, 1)
-    xy = history[..., :2]
-    both = (history_mask[:, :, 1:] & history_mask[:, :, :-1])[..., None]
-    step = torch.where(both, xy[:, :, 1:] - xy[:, :, :-1], 0.0)  # (B, N, T-1, 2)
-    velocity = F.pad(step, (0, 0, 1, 0))  # (B, N, T, 2)
-    # Clamp: a few tracking glitches jump tens of metres in one frame.
+    velocity = displacement_features(history, history_mask)  # (B, N, T, 2)
+    # In the order of FEATURE_XY, FEATURE_VELOCITY, FEATURE_OBSERVED. Clamp: a few tracking
+    # glitches jump tens of metres in one frame.
     parts = [
-        (xy / config.position_scale).clamp(-10, 10),
+        (history[..., :2] / config.position_scale).clamp(-10, 10),
         (velocity / config.velocity_scale).clamp(-10, 10),
         observed,
     ]
@@ -200,21 +211,9 @@ def history_features(
     return torch.cat(parts, dim=-1) * observed
 
 
-def constant_velocity(
-    history: torch.Tensor, history_mask: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Constant velocity as ``ConstantVelocity``: (B, N, 6, 2) future, (B, N, 2) velocity, last xy.
-
-    The velocity is (last - first observed position) / frames between them.
-    """
-    seen = history_mask.any(dim=2)  # (B, N)
-    first, last, first_xy, last_xy = first_and_last_observed(history[..., :2], history_mask)
-    velocity = mean_velocity(first, last, first_xy, last_xy)  # (B, N, 2)
-    ahead = (HISTORY_STEPS - 1 - last)[..., None] + torch.arange(
-        1, FUTURE_STEPS + 1, device=history.device
-    )  # (B, N, 6)
-    future = last_xy[:, :, None] + velocity[:, :, None] * ahead[..., None]  # (B, N, 6, 2)
-    return torch.where(seen[..., None, None], future, 0.0), velocity, last_xy
+def additive_mask(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """A bool attention mask (True: may attend) as the additive one of its shape: 0 or -inf."""
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, -math.inf)
 
 
 class MultiHeadAttention(nn.Module):
@@ -235,14 +234,23 @@ class MultiHeadAttention(nn.Module):
     ) -> torch.Tensor:
         """(S, L, C) queries over (S, K, C) memory (x itself if None); mask (S, 1, L|1, K)
         bool or additive float."""
-        c = x.shape[-1]
         if memory is None:
             q, k, v = self.qkv(x).chunk(3, dim=-1)  # (S, L, C) each
         else:
-            q = F.linear(x, self.qkv.weight[:c], self.qkv.bias[:c])
-            k, v = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:]).chunk(2, dim=-1)
-        q, k, v = (self._heads(t) for t in (q, k, v))
+            q = self._query(x)  # (S, L, C)
+            k, v = self._key_value(memory).chunk(2, dim=-1)  # (S, K, C) each
+        q, k, v = (self._heads(t) for t in (q, k, v))  # (S, H, L|K, C/H)
         return self._attend(q, k, v, mask, causal)
+
+    def _query(self, x: torch.Tensor) -> torch.Tensor:
+        """(S, L, C) -> (S, L, C) queries, from the first C rows of the fused projection."""
+        c = x.shape[-1]
+        return F.linear(x, self.qkv.weight[:c], self.qkv.bias[:c])
+
+    def _key_value(self, memory: torch.Tensor) -> torch.Tensor:
+        """(S, K, C) -> (S, K, 2C) keys then values, from the fused projection's other rows."""
+        c = memory.shape[-1]
+        return F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:])
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (S, L, C) -> (S, H, L, C/H)
@@ -271,7 +279,9 @@ class MultiHeadAttention(nn.Module):
                 )
             y = scores.softmax(dim=-1) @ v  # (S, H, L, C/H)
         else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+            y = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=mask, is_causal=causal
+            )  # (S, H, L, C/H)
         return self.out(y.transpose(1, 2).flatten(2))  # (S, H, L, C/H) -> (S, L, C)
 
     def step(self, x: torch.Tensor, cache: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -291,16 +301,12 @@ class MultiHeadAttention(nn.Module):
     ) -> torch.Tensor:
         """Attention of (S, 1, C) over a fixed memory (S, K, C) with key mask (S, 1, 1, K)
         bool, whose projections are computed once."""
-        s, _, c = x.shape
+        s = x.shape[0]
         if "memory_k" not in cache:
-            kv = F.linear(memory, self.qkv.weight[c:], self.qkv.bias[c:])
-            cache["memory_k"], cache["memory_v"] = kv.view(
-                s, -1, 2, self.heads, c // self.heads
-            ).unbind(2)
-            additive = torch.zeros(mask.shape, dtype=x.dtype, device=x.device)
-            cache["memory_mask"] = additive.masked_fill(~mask, -math.inf).view(s, -1, 1)
-            cache["query_weight"], cache["query_bias"] = self.qkv.weight[:c], self.qkv.bias[:c]
-        q = F.linear(x, cache["query_weight"], cache["query_bias"]).view(s, 1, self.heads, -1)
+            kv = self._key_value(memory).unflatten(-1, (2, self.heads, -1))  # (S, K, 2, H, C/H)
+            cache["memory_k"], cache["memory_v"] = kv.unbind(2)  # (S, K, H, C/H) each
+            cache["memory_mask"] = additive_mask(mask, x.dtype).view(s, -1, 1)  # (S, K, 1)
+        q = self._query(x).view(s, 1, self.heads, -1)  # (S, 1, H, C/H)
         return self._attend_one(q, cache["memory_k"], cache["memory_v"], cache["memory_mask"])
 
     def _attend_one(
@@ -313,7 +319,7 @@ class MultiHeadAttention(nn.Module):
         if mask is not None:
             scores = scores + mask
         y = (scores.softmax(dim=1)[..., None] * v).sum(dim=1)  # (S, H, C/H)
-        return self.out(y.flatten(1)[:, None])
+        return self.out(y.flatten(1)[:, None])  # (S, H, C/H) -> (S, 1, C)
 
 
 class SpatialSelfAttention(nn.Module):
@@ -327,7 +333,8 @@ class SpatialSelfAttention(nn.Module):
         """(B, N, T, C), additive mask (B, T, N, N) (query, key) -> (B, N, T, C)."""
         b, n, t, c = x.shape
         frames = x.transpose(1, 2).reshape(b * t, n, c)  # (B*T, N, C)
-        y = self.attention(frames, mask=mask.reshape(b * t, 1, n, n))
+        per_frame = mask.reshape(b * t, 1, n, n)  # (B*T, 1, N, N)
+        y = self.attention(frames, mask=per_frame)  # (B*T, N, C)
         return y.reshape(b, t, n, c).transpose(1, 2)  # (B, N, T, C)
 
 
@@ -518,8 +525,9 @@ class S2TNet(nn.Module):
         self.config = config
         c = config.d_model
         self.embedding = nn.Linear(config.num_features, c)
-        self.decoder_embedding = nn.Linear(4, c)
-        self.agent_embedding = nn.Linear(5, c) if config.agent_frame else None
+        self.decoder_embedding = nn.Linear(NUM_DECODER_INPUTS, c)
+        # The agent's own history in its frame, laid out as the coordinate features.
+        self.agent_embedding = nn.Linear(NUM_COORDINATE_FEATURES, c) if config.agent_frame else None
         self.register_buffer(
             "positional", sinusoid_encoding(HISTORY_STEPS + FUTURE_STEPS, c), persistent=False
         )
@@ -562,31 +570,40 @@ class S2TNet(nn.Module):
         x = self.embedding(history_features(history, history_mask, self.config))  # (B, N, T, C)
         x = self.dropout(x + self.positional[:HISTORY_STEPS])
         if len(self.spatio_temporal):
-            # As an additive mask (0 or -inf), converted once rather than in every layer.
-            mask = self.spatial_mask(history, history_mask)
-            mask = torch.zeros(mask.shape, dtype=x.dtype, device=x.device).masked_fill(
-                ~mask, -math.inf
-            )  # (B, T, N, N)
+            # As an additive mask, converted once rather than in every layer.
+            mask = additive_mask(self.spatial_mask(history, history_mask), x.dtype)  # (B, T, N, N)
             for layer in self.spatio_temporal:
                 x = layer(x, mask)
         memory = x[index]  # (M, T, C)
         key_mask = history_mask[index][:, None, None, :]  # (M, 1, 1, T)
         if self.agent_embedding is not None:
+            # Each agent as a scene of its own: (M, 1, T, 6) history, (M, 1, T) mask.
             own = history_features(
                 history[index][:, None],
                 history_mask[index][:, None],
                 dataclasses.replace(self.config, features="coordinates"),
-            )
-            own = own[:, 0]  # (M, T, 5): x, y, velocity, observed; made relative below
-            last = own[:, -1:, :2]
-            relative = (own[..., :2] - last) * own[..., 4:]
-            local = torch.cat(
-                [to_agent(relative, axis), to_agent(own[..., 2:4], axis), own[..., 4:]], dim=-1
-            )
+            )[:, 0]  # (M, T, 5)
+            observed = own[..., FEATURE_OBSERVED]  # (M, T, 1)
+            xy = own[..., FEATURE_XY]  # (M, T, 2)
+            # Positions from the last frame (where every agent to predict is observed).
+            relative = (xy - xy[:, -1:]) * observed  # (M, T, 2)
+            velocity = to_agent(own[..., FEATURE_VELOCITY], axis)  # (M, T, 2)
+            local = torch.cat([to_agent(relative, axis), velocity, observed], dim=-1)  # (M, T, 5)
             memory = memory + self.agent_embedding(local)
         for layer in self.temporal_encoder:
             memory = layer(memory, key_mask)
         return memory, key_mask
+
+    def _embed_decoder_inputs(
+        self, steps: torch.Tensor, cv_local: torch.Tensor, position: int
+    ) -> torch.Tensor:
+        """(M, L, 2) steps and (M, 1, 2) CV velocity, in the agent frames, at future positions
+        ``position`` onwards -> (M, L, C) decoder input."""
+        inputs = torch.cat([steps, cv_local.expand_as(steps)], dim=-1)  # (M, L, 4)
+        inputs = inputs / self.config.velocity_scale
+        start = HISTORY_STEPS + position
+        positional = self.positional[start : start + steps.shape[1]]  # (L, C)
+        return self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
 
     def decode(
         self,
@@ -598,15 +615,11 @@ class S2TNet(nn.Module):
     ) -> torch.Tensor:
         """Step corrections (M, L, 2) from the previous steps (M, L, 2) and CV velocity (M, 2);
         inputs and outputs in the scene frame, the work in the agent frames of x ``axis``."""
-        scale = self.config.velocity_scale
-        steps, cv = to_agent(steps, axis), to_agent(cv, axis)
-        inputs = torch.cat([steps, cv[:, None].expand_as(steps)], dim=-1) / scale  # (M, L, 4)
-        length = steps.shape[1]
-        positional = self.positional[HISTORY_STEPS : HISTORY_STEPS + length]
-        y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
+        steps, cv = to_agent(steps, axis), to_agent(cv, axis)  # (M, L, 2), (M, 2)
+        y = self._embed_decoder_inputs(steps, cv[:, None], 0)  # (M, L, C)
         for layer in self.decoder:
             y = layer(y, memory, key_mask)
-        return to_scene(self.generator(y, cv.norm(dim=-1)[:, None, None]), axis)
+        return to_scene(self.generator(y, cv.norm(dim=-1)[:, None, None]), axis)  # (M, L, 2)
 
     def decode_step(
         self,
@@ -626,13 +639,11 @@ class S2TNet(nn.Module):
         dict per layer, filled in order), so decoding 6 steps costs 6 positions, not
         1 + 2 + ... + 6.
         """
-        scale = self.config.velocity_scale
-        inputs = torch.cat([to_agent(step, axis)[:, None], cv_local], dim=-1) / scale  # (M, 1, 4)
-        positional = self.positional[HISTORY_STEPS + position]
-        y = self.dropout(self.decoder_embedding(inputs.clamp(-10, 10)) + positional)
+        local = to_agent(step, axis)[:, None]  # (M, 1, 2)
+        y = self._embed_decoder_inputs(local, cv_local, position)  # (M, 1, C)
         for layer, cache in zip(self.decoder, caches, strict=True):
             y = cast(TemporalDecoderLayer, layer).step(y, memory, key_mask, cache)
-        return to_scene(self.generator(y, speed)[:, 0], axis)
+        return to_scene(self.generator(y, speed)[:, 0], axis)  # (M, 2)
 
     def forward(
         self, history: torch.Tensor, history_mask: torch.Tensor, category: torch.Tensor
@@ -662,14 +673,14 @@ class S2TNet(nn.Module):
             return baseline
         cv = velocity[index]  # (M, 2)
         if self.config.agent_frame:
-            axis = agent_frame(cv, history[index][:, -1, HEADING])
+            axis = agent_frame(cv, history[index][:, -1, HEADING])  # (M, 2)
         else:
-            axis = torch.zeros_like(cv)
+            axis = torch.zeros_like(cv)  # (M, 2): the scene's x for every agent
             axis[:, 0] = 1.0
         memory, key_mask = self.encode(history, history_mask, index, axis)
         base = cv if self.config.residual_to_cv else torch.zeros_like(cv)
         # The first decoder input is the last observed step (CV where that is unknown).
-        last_step = history[index][:, -1, :2] - history[index][:, -2, :2]
+        last_step = history[index][:, -1, :2] - history[index][:, -2, :2]  # (M, 2)
         first = torch.where(history_mask[index][:, -2:-1], last_step, cv)  # (M, 2)
         detached = self.training and self.config.decoder_training == "detached"
         # The detached rollout runs without dropout, as the decoder's inputs will at test time,
@@ -691,7 +702,7 @@ class S2TNet(nn.Module):
             steps = torch.stack(rollout, dim=1)  # (M, 7, 2); (M, 6, 2) when detached
         if detached:
             # One parallel causal pass on the model's own rollout, with gradients.
-            steps = base[:, None] + self.decode(memory, key_mask, steps, cv, axis)
+            steps = base[:, None] + self.decode(memory, key_mask, steps, cv, axis)  # (M, 6, 2)
         else:
             steps = steps[:, 1:]  # (M, 6, 2)
         future = last_xy[index][:, None] + steps.cumsum(dim=1)  # (M, 6, 2)
