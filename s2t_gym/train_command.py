@@ -21,8 +21,7 @@ import torch.distributed as dist
 from s2t_gym.cli import finite_float, nonnegative_int, positive_float, positive_int
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files
 from s2t_gym.data.splits import VALIDATION_FILES
-from s2t_gym.predictors.base import predictor_class
-from s2t_gym.predictors.learned import LearnedPredictor, config_from_dict
+from s2t_gym.predictors.learned import LearnedPredictor, config_from_dict, learned_predictor_class
 from s2t_gym.training import SELECTION_KEY, Recipe, TrainConfig, train
 
 logger = logging.getLogger(__name__)
@@ -226,9 +225,7 @@ def run_train(args: argparse.Namespace) -> int:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    cls = predictor_class(args.predictor)
-    if not (isinstance(cls, type) and issubclass(cls, LearnedPredictor)):
-        raise ValueError(f"predictor {args.predictor!r} is not a learned predictor")
+    cls = learned_predictor_class(args.predictor)
     recipe = Recipe.of(args.predictor, args.recipe) if args.recipe is not None else None
     model_config = parse_model_settings(cls, args.set, recipe.model_config if recipe else None)
     config = train_config(args, recipe, world)

@@ -14,7 +14,8 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-import s2t_gym.training
+import s2t_gym.training.loop
+import s2t_gym.training.runtime
 from s2t_gym.cli import build_parser, main
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
@@ -492,14 +493,14 @@ def test_an_interrupted_run_saves_its_step_and_resumes_as_an_unbroken_run(
     config = TrainConfig(steps=7, ema_decay=0.9, **{**FAST, "checkpoint_every": 100})
     train("s2tnet", windows, None, tmp_path / "a.pt", config, SMALL, progress=False)
     average = s2t_gym.training.update_average
-    monkeypatch.setattr(s2t_gym.training, "update_average", _signal_at(2, *signums))
+    monkeypatch.setattr(s2t_gym.training.loop, "update_average", _signal_at(2, *signums))
     out = tmp_path / "b.pt"
     with pytest.raises(KeyboardInterrupt, match="interrupted at step 3; its state is in"):
         train("s2tnet", windows, None, out, config, SMALL, progress=False)
     assert torch.load(f"{out}.state.pt", weights_only=True)["step"] == 3
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-    monkeypatch.setattr(s2t_gym.training, "update_average", average)
+    monkeypatch.setattr(s2t_gym.training.loop, "update_average", average)
     train("s2tnet", windows, None, out, config, SMALL, resume=True, progress=False)
     a, b = (torch.load(tmp_path / f"{n}.pt.state.pt", weights_only=True) for n in "ab")
     assert a["step"] == b["step"] == 7
@@ -507,9 +508,9 @@ def test_an_interrupted_run_saves_its_step_and_resumes_as_an_unbroken_run(
 
 
 def test_a_second_signal_later_stops_at_once(tmp_path, windows, monkeypatch):
-    monkeypatch.setattr(s2t_gym.training._Interrupts, "RELAYED_SECONDS", 0.0)
+    monkeypatch.setattr(s2t_gym.training.runtime.Interrupts, "RELAYED_SECONDS", 0.0)
     monkeypatch.setattr(
-        s2t_gym.training, "update_average", _signal_at(2, signal.SIGINT, signal.SIGINT)
+        s2t_gym.training.loop, "update_average", _signal_at(2, signal.SIGINT, signal.SIGINT)
     )
     config = TrainConfig(steps=7, ema_decay=0.9, **{**FAST, "checkpoint_every": 100})
     with pytest.raises(KeyboardInterrupt) as stopped:
@@ -586,7 +587,7 @@ def test_a_run_killed_before_its_first_state_starts_afresh(tmp_path, windows, he
 
 
 def test_an_ignored_signal_stays_ignored(tmp_path, windows, monkeypatch):
-    monkeypatch.setattr(s2t_gym.training, "update_average", _signal_at(0, signal.SIGINT))
+    monkeypatch.setattr(s2t_gym.training.loop, "update_average", _signal_at(0, signal.SIGINT))
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a background job
     try:
         config = TrainConfig(steps=3, ema_decay=0.9, **FAST)
@@ -687,16 +688,16 @@ def _ddp_rank(
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=2)
     if rank == signalled_rank:
-        s2t_gym.training.update_average = _signal_at(1, signal.SIGTERM)
+        s2t_gym.training.loop.update_average = _signal_at(1, signal.SIGTERM)
     losses = []
-    step = s2t_gym.training.optimizer_step
+    step = s2t_gym.training.loop.optimizer_step
 
     def recorded_step(*args):
         loss = step(*args)
         losses.append(float(loss))
         return loss
 
-    s2t_gym.training.optimizer_step = recorded_step
+    s2t_gym.training.loop.optimizer_step = recorded_step
     try:
         config = TrainConfig(steps=4, ema_decay=0.9, **FAST)  # the average's update signals
         summary = train(

@@ -32,7 +32,7 @@ from torch import nn
 
 from s2t_gym.atomic import replace_atomically
 from s2t_gym.data.scenes import HEADING, X, Y
-from s2t_gym.predictors.base import Predictor
+from s2t_gym.predictors.base import Predictor, predictor_class, registered_predictors
 
 if TYPE_CHECKING:
     # typing.Self is Python 3.11; annotations only, so 3.10 runs without typing_extensions.
@@ -317,3 +317,20 @@ class LearnedPredictor(Predictor):
                 f"(shipped: {', '.join(cls.shipped_datasets()) or 'none'})"
             )
         return load_checkpoint_file(path), str(path)
+
+
+def learned_predictor_class(name: str) -> type[LearnedPredictor]:
+    """The class registered as ``name``, or a ValueError where it is not a learned predictor
+    (one with weights to train)."""
+    cls = predictor_class(name)
+    if isinstance(cls, type) and issubclass(cls, LearnedPredictor):
+        return cls
+    learned = [
+        n
+        for n in registered_predictors()
+        if isinstance(c := predictor_class(n), type) and issubclass(c, LearnedPredictor)
+    ]
+    raise ValueError(
+        f"predictor {name!r} is not a learned predictor, so it has no weights to train or "
+        f"load; the learned ones: {', '.join(learned)}"
+    )
