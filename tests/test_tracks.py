@@ -10,7 +10,8 @@ import torch
 
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import BIG_VEHICLE, CYCLIST, PEDESTRIAN, SMALL_VEHICLE
-from s2t_gym.predictors.s2tnet import S2TNet, S2TNetConfig, constant_velocity
+from s2t_gym.predictors.frames import constant_velocity
+from s2t_gym.predictors.s2tnet import S2TNet, S2TNetConfig
 from s2t_gym.predictors.tracks import join_tracks
 
 torch.set_num_threads(1)
