@@ -234,7 +234,7 @@ def test_windows_with_nothing_in_their_history_are_skipped_with_a_warning(
     path = tmp_path / "gap.txt"
     frames = [*range(6), *range(20, 32)]
     path.write_text("\n".join(f"{f} 1 1 {f}.0 3.0 0 4 2 1.5 0" for f in frames) + "\n")
-    with caplog.at_level("WARNING", logger="s2t_gym.data.apolloscape"):
+    with caplog.at_level("WARNING", logger="s2t_gym.data.windows"):
         batch = make_windows(read_sequence(path))
     assert batch.frame_id[:, 0].tolist() == [*range(6), *range(15, 21)]
     assert batch.agent_mask.any(axis=1).all() and np.isfinite(batch.offset).all()
@@ -248,7 +248,7 @@ def test_a_mistyped_frame_id_costs_neither_memory_nor_empty_windows(
     path = tmp_path / "typo.txt"
     frames = [*range(20), 10**9]
     path.write_text("\n".join(f"{f} 1 1 {f % 100}.0 3.0 0 4 2 1.5 0" for f in frames) + "\n")
-    with caplog.at_level("WARNING", logger="s2t_gym.data.apolloscape"):
+    with caplog.at_level("WARNING", logger="s2t_gym.data.windows"):
         batch = make_windows(read_sequence(path))
     # Windows start at frames 0..19 only (those from 9 on run out of rows in their future);
     # the stray row, the file's last frame, has no future to be a window's history.

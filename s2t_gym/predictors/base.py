@@ -21,7 +21,13 @@ from typing import ClassVar
 
 import numpy as np
 
-from s2t_gym.data.scenes import CATEGORIES, CATEGORY, FUTURE_STEPS, HISTORY_STEPS, NUM_FEATURES
+from s2t_gym.data.scenes import (
+    CATEGORY,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    NUM_CATEGORY_VALUES,
+    NUM_FEATURES,
+)
 from s2t_gym.plugins import import_named
 
 OBSERVATION_KEYS = ("history", "history_mask", "category")
@@ -77,7 +83,7 @@ class Predictor(ABC):
             )
         history_mask, category = history_mask.reshape(b, n, HISTORY_STEPS), category.reshape(b, n)
         _check_values("observation['history_mask']", history_mask, 1, batched)
-        _check_values("observation['category']", category, max(CATEGORIES), batched)
+        _check_values("observation['category']", category, NUM_CATEGORY_VALUES - 1, batched)
         history_mask, category = history_mask.astype(bool), category.astype(np.int64)
         bad = ~np.isfinite(history) & history_mask[..., None]
         if bad.any():
@@ -91,7 +97,7 @@ class Predictor(ABC):
             return empty if batched else empty[0]
         observed_category = np.where(history_mask, history[..., CATEGORY], 0)
         label = "observation['history'] (its category feature, at an observed frame)"
-        _check_values(label, observed_category, max(CATEGORIES), batched)
+        _check_values(label, observed_category, NUM_CATEGORY_VALUES - 1, batched)
         # Unobserved entries may hold anything (NaN included): models see zeros there.
         history = np.where(history_mask[..., None], history, np.float32(0))
         prediction = self.predict_batch(history, history_mask, category)

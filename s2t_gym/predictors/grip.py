@@ -62,11 +62,11 @@ import torch
 from torch import nn
 
 from s2t_gym.data.scenes import (
-    CATEGORIES,
     FUTURE_STEPS,
     HEADING,
     HISTORY_STEPS,
     LENGTH,
+    NUM_CATEGORY_VALUES,
     NUM_FEATURES,
     WIDTH,
 )
@@ -328,7 +328,7 @@ class Grip(nn.Module):
         self.category_embedding = (
             None
             if config.published
-            else nn.Embedding(max(CATEGORIES) + 1, config.category_embedding)
+            else nn.Embedding(NUM_CATEGORY_VALUES, config.category_embedding)
         )
         decoders = [Seq2SeqDecoder(config) for _ in range(config.num_decoders)]
         if config.start_at_cv:

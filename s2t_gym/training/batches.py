@@ -7,7 +7,7 @@ import math
 import numpy as np
 import torch
 
-from s2t_gym.data.scenes import SceneBatch
+from s2t_gym.data.scenes import NUM_CATEGORY_VALUES, SceneBatch
 from s2t_gym.metrics import CATEGORY_TYPES, CATEGORY_WEIGHTS
 from s2t_gym.predictors.learned import rotate_history, rotate_xy
 from s2t_gym.training.config import TrainConfig
@@ -54,10 +54,12 @@ class WindowSet:
 
 
 def category_weights(windows: SceneBatch) -> torch.Tensor:
-    """(6,) loss weight per object type: metric weight / frequency, mean 1 over scored points."""
+    """(NUM_CATEGORY_VALUES,) loss weight per object type: metric weight / frequency, mean 1
+    over scored points."""
     scored = windows.future_mask & windows.considered[:, :, None]
-    counts = np.bincount(windows.future_category[scored], minlength=6).astype(np.float64)
-    weights = np.zeros(6)
+    scored_types = windows.future_category[scored]
+    counts = np.bincount(scored_types, minlength=NUM_CATEGORY_VALUES).astype(np.float64)
+    weights = np.zeros(NUM_CATEGORY_VALUES)
     for c, types in CATEGORY_TYPES.items():
         share = counts[list(types)].sum()
         if share:
