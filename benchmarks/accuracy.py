@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from s2t_gym.cli import format_counts, format_table, positive_int, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli.common import format_counts, format_table, positive_int
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.evaluation import evaluate
 from s2t_gym.metrics import DisplacementMetrics

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from s2t_gym.cli import positive_int, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli.common import positive_int
 from s2t_gym.data import load_windows, read_sequence, train_files
 
 # The scripts run as files (python benchmarks/NAME.py) or as modules (python -m).

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from s2t_gym.cli import write_json_atomic
+from s2t_gym.atomic import write_json_atomic
 from s2t_gym.data.apolloscape import load_windows, read_sequence, test_file, train_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES

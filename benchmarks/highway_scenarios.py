@@ -23,7 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli.common import nonnegative_int, positive_int
 from s2t_gym.data.apolloscape import write_sequence
 from s2t_gym.data.highway import check_scenario, record_episodes
 from s2t_gym.envs import PredictionEnv

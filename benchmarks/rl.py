@@ -35,7 +35,8 @@ from typing import Any
 
 import gymnasium as gym
 
-from s2t_gym.cli import nonnegative_int, positive_int, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli.common import nonnegative_int, positive_int
 from s2t_gym.data.highway import make_highway_env
 from s2t_gym.predictors import make_predictor
 from s2t_gym.wrappers import OBSERVATION_KEY, PredictiveFeatureWrapper

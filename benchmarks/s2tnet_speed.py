@@ -37,7 +37,8 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from s2t_gym.cli import positive_int, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli.common import positive_int
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors.s2tnet import S2TNetPredictor

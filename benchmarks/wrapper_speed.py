@@ -28,7 +28,8 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from s2t_gym.cli import positive_int, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli.common import positive_int
 from s2t_gym.data.highway import ego_action, make_highway_env
 from s2t_gym.predictors import Predictor, make_predictor, predictor_class
 from s2t_gym.predictors.learned import LearnedPredictor

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from s2t_gym.cli import COMMANDS, Command, main, write_json_atomic
+from s2t_gym.atomic import write_json_atomic
+from s2t_gym.cli import COMMANDS, Command, main
 from s2t_gym.data import load_windows, select_files
 from s2t_gym.metrics import TABLE_COLUMNS, DisplacementMetrics
 from s2t_gym.predictors import ConstantVelocity, Predictor
@@ -296,7 +297,7 @@ def test_apolloscape_options_are_rejected_by_another_source(
 def test_a_subcommand_whose_module_is_missing_is_one_line(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    broken = Command("s2t_gym.no_such_module", "add_arguments", "run", "a missing module")
+    broken = Command("s2t_gym.no_such_module", "a missing module")
     monkeypatch.setitem(COMMANDS, "broken", broken)
     assert main(["broken"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

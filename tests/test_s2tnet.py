@@ -367,7 +367,7 @@ def test_bad_checkpoints_are_clear_errors(tmp_path, monkeypatch):
 
 
 def test_model_settings_are_read_as_their_fields_types():
-    from s2t_gym.train_command import parse_model_settings
+    from s2t_gym.cli.train import parse_model_settings
 
     config = parse_model_settings(S2TNetPredictor, ["temporal_encoder=false", "dropout=0"])
     assert config.temporal_encoder is False and config.dropout == 0.0

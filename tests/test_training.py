@@ -17,12 +17,12 @@ import torch.multiprocessing as mp
 import s2t_gym.training.loop
 import s2t_gym.training.runtime
 from s2t_gym.cli import build_parser, main
+from s2t_gym.cli.train import train_config
 from s2t_gym.data.apolloscape import load_windows, select_files
 from s2t_gym.data.scenes import HEADING, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors import make_predictor
 from s2t_gym.predictors.s2tnet import S2TNet, S2TNetConfig
-from s2t_gym.train_command import train_config
 from s2t_gym.training import (
     SELECTION_KEY,
     Recipe,

@@ -18,7 +18,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from s2t_gym.cli import finite_float, nonnegative_int, positive_float, positive_int
+from s2t_gym.cli import EXIT_OK
+from s2t_gym.cli.common import finite_float, nonnegative_int, positive_float, positive_int
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors.learned import LearnedPredictor, config_from_dict, learned_predictor_class
@@ -61,7 +62,7 @@ _HELP = {
 }
 
 
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``s2t-gym train`` (one per ``TrainConfig`` field, plus data and output)."""
     parser.add_argument(
         "--predictor", required=True, help="learned predictor to train (s2tnet or grip)"
@@ -211,7 +212,7 @@ def train_config(args: argparse.Namespace, recipe: Recipe | None, world: int) ->
     return TrainConfig(**{**base, **given})
 
 
-def run_train(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """``s2t-gym train``: load the files, train, print the best validation scores."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // world))
@@ -284,4 +285,4 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"trained {summary['step']} steps in {seconds}; {scores}; wrote {args.out}")
     if world > 1:
         dist.destroy_process_group()
-    return 0
+    return EXIT_OK

@@ -10,7 +10,8 @@ import argparse
 import os
 from pathlib import Path
 
-from s2t_gym.cli import nonnegative_int, positive_int, window_frames
+from s2t_gym.cli import EXIT_OK
+from s2t_gym.cli.common import nonnegative_int, positive_int, window_frames
 from s2t_gym.data.apolloscape import write_sequence
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
@@ -23,7 +24,7 @@ from s2t_gym.data.highway import (
 from s2t_gym.data.scenes import WINDOW_STEPS
 
 
-def add_record_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenario",
         default="highway-fast-v0",
@@ -60,7 +61,7 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def run_record(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     check_ego_actions(args.scenario)
@@ -87,4 +88,4 @@ def run_record(args: argparse.Namespace) -> int:
     print(
         f"wrote {args.episodes} episodes of {args.scenario} ({frames} frames, {rows} rows) to {out}"
     )
-    return 0
+    return EXIT_OK
