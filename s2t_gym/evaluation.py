@@ -18,7 +18,6 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from s2t_gym.data.highway import warn_if_not_trained_on
 from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.envs.config import PredictionConfig, check_int
 from s2t_gym.envs.highway import HighwaySource
@@ -26,6 +25,7 @@ from s2t_gym.envs.prediction import PredictionEnv
 from s2t_gym.envs.source import EpisodeTooShort
 from s2t_gym.metrics import CATEGORY_TYPES, DisplacementMetrics
 from s2t_gym.predictors.base import Predictor, make_predictor
+from s2t_gym.predictors.learned import warn_if_not_trained_on
 
 logger = logging.getLogger(__name__)
 

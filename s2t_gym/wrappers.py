@@ -25,7 +25,6 @@ from s2t_gym.data.highway import (
     highway_base,
     restore_simulator_defaults,
     vehicle_state,
-    warn_if_not_trained_on,
 )
 from s2t_gym.data.scenes import (
     CATEGORY,
@@ -37,6 +36,7 @@ from s2t_gym.data.scenes import (
 )
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors.base import Predictor, make_predictor
+from s2t_gym.predictors.learned import warn_if_not_trained_on
 
 OBSERVATION_KEY = "observation"
 FUTURE_KEY = "predicted_future"

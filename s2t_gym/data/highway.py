@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import difflib
 import math
-import warnings
 from collections.abc import Iterator, Mapping
 from typing import TYPE_CHECKING, Any, cast
 
@@ -349,31 +348,6 @@ class TrafficRecorder:
 def episode_name(scenario: str, seed: int) -> str:
     """Name (and file stem) of the recording of ``scenario`` under ``seed``."""
     return f"{scenario}_seed{seed}"
-
-
-def warn_if_not_trained_on(predictor: object, scenario: str) -> None:
-    """Warn where a predictor's training files are none of ``scenario``'s recordings.
-
-    Weights learned on one scenario's traffic can predict another's worse than constant
-    velocity (S2TNet's highway-fast weights on roundabout-v0 and intersection-v0, see
-    ``benchmarks/RESULTS.md``); ApolloScape's weights have never seen highway speeds.
-    Predictors without recorded training files pass silently.
-    """
-    files = getattr(predictor, "train_files", None) or ()
-    scenarios = sorted({name.partition("_seed")[0] for name in files if "_seed" in name})
-    if not files or scenario in scenarios:
-        return
-    learned = f"{', '.join(scenarios)} traffic" if scenarios else f"other traffic ({files[0]}, ...)"
-    name = getattr(predictor, "name", "predictor")
-    shipped = getattr(predictor, "shipped_datasets", None)
-    mix = callable(shipped) and "highway-mix" in shipped()
-    warnings.warn(
-        f"the {name} weights were trained on {learned}, not {scenario}'s, where they may "
-        "predict worse than constant velocity; pass weights trained on it"
-        f"{f' ({name} ships `highway-mix`, see the README)' if mix else ''} or make them with "
-        f"`s2t-gym record --scenario {scenario}` and `s2t-gym train`",
-        stacklevel=3,
-    )
 
 
 def record_episode(

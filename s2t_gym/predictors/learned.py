@@ -334,3 +334,27 @@ def learned_predictor_class(name: str) -> type[LearnedPredictor]:
         f"predictor {name!r} is not a learned predictor, so it has no weights to train or "
         f"load; the learned ones: {', '.join(learned)}"
     )
+
+
+def warn_if_not_trained_on(predictor: Predictor, scenario: str) -> None:
+    """Warn where a predictor's training files are none of ``scenario``'s recordings.
+
+    Weights learned on one scenario's traffic can predict another's worse than constant
+    velocity (S2TNet's highway-fast weights on roundabout-v0 and intersection-v0, see
+    ``benchmarks/RESULTS.md``); ApolloScape's weights have never seen highway speeds.
+    Predictors without recorded training files pass silently.
+    """
+    files = getattr(predictor, "train_files", None) or ()
+    scenarios = sorted({name.partition("_seed")[0] for name in files if "_seed" in name})
+    if not files or scenario in scenarios:
+        return
+    learned = f"{', '.join(scenarios)} traffic" if scenarios else f"other traffic ({files[0]}, ...)"
+    name = predictor.name or type(predictor).__name__
+    mix = isinstance(predictor, LearnedPredictor) and "highway-mix" in predictor.shipped_datasets()
+    warnings.warn(
+        f"the {name} weights were trained on {learned}, not {scenario}'s, where they may "
+        "predict worse than constant velocity; pass weights trained on it"
+        f"{f' ({name} ships `highway-mix`, see the README)' if mix else ''} or make them with "
+        f"`s2t-gym record --scenario {scenario}` and `s2t-gym train`",
+        stacklevel=3,
+    )
