@@ -28,13 +28,13 @@ from s2t_gym.training import (
     Recipe,
     TrainConfig,
     WindowSet,
-    augment,
     augmented,
     category_weights,
     drop_agents,
     make_optimizer,
     noam_rate,
     optimizer_step,
+    rotate_scenes,
     train,
     trajectory_loss,
     update_average,
@@ -72,7 +72,7 @@ def distances(points: torch.Tensor) -> torch.Tensor:
 
 def test_augmentation_is_a_true_rotation(windows):
     batch = WindowSet(windows[np.arange(16)]).batch(np.arange(16))
-    turned = augment(batch, torch.Generator().manual_seed(0))
+    turned = rotate_scenes(batch, torch.Generator().manual_seed(0))
     mask = batch["history_mask"]
     for b in range(4):
         xy, new = batch["history"][b, :, :, :2][mask[b]], turned["history"][b, :, :, :2][mask[b]]
@@ -102,7 +102,7 @@ def test_augmentation_is_a_true_rotation(windows):
 
 def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
     batch = WindowSet(windows[np.arange(32)]).batch(np.arange(32))
-    turned = augment(batch, torch.Generator().manual_seed(0), step_degrees=90.0)
+    turned = rotate_scenes(batch, torch.Generator().manual_seed(0), step_degrees=90.0)
     mask = batch["history_mask"]
     xy, new = batch["history"][..., :2][mask], turned["history"][..., :2][mask]
     far = xy.norm(dim=-1) > 1.0
@@ -118,7 +118,7 @@ def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
     with pytest.raises(ValueError, match="rotate is False"):
         TrainConfig(rotation_step=90.0, rotate=False)
     # A jitter keeps every turn within its range of a right angle, and not on it.
-    jittered = augment(batch, torch.Generator().manual_seed(0), 90.0, jitter_degrees=10.0)
+    jittered = rotate_scenes(batch, torch.Generator().manual_seed(0), 90.0, jitter_degrees=10.0)
     new = jittered["history"][..., :2][mask]
     angle = torch.atan2(new[far, 1], new[far, 0]) - torch.atan2(xy[far, 1], xy[far, 0])
     off = torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4  # from the nearest
@@ -127,7 +127,7 @@ def test_right_angle_augmentation_turns_by_multiples_of_90_degrees(windows):
     # No jitter draws nothing more, so recipes from before the setting repeat their batches.
     turns_only, unjittered = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
     torch.randint(4, (32,), generator=turns_only)
-    augment(batch, unjittered, 90.0, jitter_degrees=0.0)
+    rotate_scenes(batch, unjittered, 90.0, jitter_degrees=0.0)
     assert torch.equal(unjittered.get_state(), turns_only.get_state())
     with pytest.raises(ValueError, match="needs rotation_step"):
         TrainConfig(rotation_jitter=10.0)
@@ -255,7 +255,7 @@ def test_training_batch_is_augmented_only_as_the_recipe_says(windows):
     config = TrainConfig(rotation_step=90, rotation_jitter=10, agent_dropout=0.5)
     both = augmented(batch, torch.Generator().manual_seed(0), config)
     generator = torch.Generator().manual_seed(0)
-    expected = drop_agents(augment(batch, generator, 90, 10), generator, 0.5)
+    expected = drop_agents(rotate_scenes(batch, generator, 90, 10), generator, 0.5)
     assert all(torch.equal(both[k], expected[k]) for k in batch)
     assert not torch.equal(both["history_mask"], batch["history_mask"])
 

@@ -17,13 +17,13 @@ the seed, the step and the rank, so a resumed run is the same as an uninterrupte
 
 from s2t_gym.training.batches import (
     WindowSet,
-    augment,
     augmented,
     category_weights,
     drop_agents,
+    rotate_scenes,
 )
 from s2t_gym.training.config import LOSSES, SCHEDULES, TARGETS, Recipe, TrainConfig, noam_rate
-from s2t_gym.training.loop import SELECTION_KEY, train, validate
+from s2t_gym.training.loop import SELECTION_KEY, train, validation_scores
 from s2t_gym.training.step import make_optimizer, optimizer_step, trajectory_loss, update_average
 
 __all__ = [
@@ -34,15 +34,15 @@ __all__ = [
     "Recipe",
     "TrainConfig",
     "WindowSet",
-    "augment",
     "augmented",
     "category_weights",
     "drop_agents",
     "make_optimizer",
     "noam_rate",
     "optimizer_step",
+    "rotate_scenes",
     "train",
     "trajectory_loss",
     "update_average",
-    "validate",
+    "validation_scores",
 ]

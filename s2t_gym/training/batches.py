@@ -68,7 +68,7 @@ def category_weights(windows: SceneBatch) -> torch.Tensor:
     return torch.tensor(weights, dtype=torch.float32)
 
 
-def augment(
+def rotate_scenes(
     batch: dict[str, torch.Tensor],
     generator: torch.Generator,
     step_degrees: float = 0.0,
@@ -114,7 +114,7 @@ def augmented(
 ) -> dict[str, torch.Tensor]:
     """The recipe's augmentations of a training batch: its turns, then its removed agents."""
     if config.rotate:
-        batch = augment(batch, generator, config.rotation_step, config.rotation_jitter)
+        batch = rotate_scenes(batch, generator, config.rotation_step, config.rotation_jitter)
     if config.agent_dropout:
         batch = drop_agents(batch, generator, config.agent_dropout)
     return batch

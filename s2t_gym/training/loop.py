@@ -46,7 +46,7 @@ def selection_score(scores: dict[str, float]) -> float:
     return scores.get(SELECTION_KEY, scores["WSADE"])
 
 
-def validate(
+def validation_scores(
     predictor: LearnedPredictor, windows: WindowSet, batch_size: int = 128
 ) -> dict[str, float]:
     """The official metric of ``predictor`` over ``windows`` (batched by agent count)."""
@@ -242,7 +242,7 @@ def _train(
 
     def validate_and_publish(windows: WindowSet, select: bool = True) -> None:
         final = ema if ema is not None else model
-        scores = validate(cls(model_config, final, config.val_rotations), windows)
+        scores = validation_scores(cls(model_config, final, config.val_rotations), windows)
         if select:
             summary["history"].append(
                 {"step": step, **{k: scores[k] for k in ("WSADE", "WSFDE", SELECTION_KEY)}}
