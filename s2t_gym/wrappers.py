@@ -86,7 +86,9 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
 
     Rows are the K nearest other vehicles within ``D`` of the ego (straight-line distance,
     behind it too), nearest first: not Kinematics' rows, which follow the lane and have
-    their own scales; ``info["predicted_vehicle_id"]`` names each row's vehicle.
+    their own scales; ``info["predicted_vehicle_id"]`` names each row's vehicle. They are
+    read after the env's step, so on intersection-v0, which removes and spawns vehicles after
+    computing its observation, they may hold a vehicle its observation does not yet show.
 
     ## How it predicts
 
