@@ -120,12 +120,13 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
       weights trained on highway-env traffic, where they exist).
     * ``num_vehicles=5``, ``max_distance=100.0``, ``normalize=True``,
       ``score_online=True``.
-    * ``observation_bound=None``: the bound of the wrapped observation's features where its
-      space has none. ``None`` takes the bounds highway-env keeps (its Kinematics
-      observation normalises and clips x, y, vx, vy to [-1, 1] by default, and
-      ``presence``, ``cos_h``, ``sin_h`` lie there), and refuses an observation with
-      features it leaves unbounded (``heading``, ``long_off``, ... or any with ``normalize``
-      or ``clip`` off): give their bound here, and values beyond it are clipped (with a
+    * ``observation_bound=None``: the bound of the wrapped observation where its space has
+      none. ``None`` takes the bound highway-env keeps, 1 (its Kinematics observation
+      normalises and clips x, y, vx, vy to [-1, 1] by default, and ``presence``, ``cos_h``,
+      ``sin_h`` lie there), and refuses an observation with features it leaves unbounded
+      (``heading``, ``long_off``, ... or any with ``normalize`` or ``clip`` off, as in
+      exit-v0), at construction and at a reset with a new config. A number B bounds every
+      feature of such a space by +-B instead, and values beyond it are clipped (with a
       warning the first time). NaN, which highway-env gives for a feature an object lacks
       (an obstacle's heading in merge-v0), reads 0, with a warning the first time.
 
@@ -209,13 +210,9 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._warned_clipping = self._warned_nan = False
         # Images stay as they are, so that a policy can read them with a CNN.
         self._image = inner.dtype == np.uint8 and len(inner.shape) == 3
+        self._bound_given = observation_bound is not None
         if not self._image:
-            bound = observation_bound
-            if (
-                bound is None
-                and not np.isfinite(np.r_[inner.low.ravel(), inner.high.ravel()]).all()
-            ):
-                bound = _highway_env_bound(highway_base(env).observation_type)
+            bound = observation_bound if self._bound_given else self._kept_bound()
             self._observation_bound = 1.0 if bound is None else float(bound)
         # The farthest a vehicle within D can get in the 3 s forecast.
         limit = (self.max_distance + FUTURE_SECONDS * _top_speed()) / self.unit
@@ -236,6 +233,15 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         self._episode_metrics = DisplacementMetrics()
         self._drawn: np.ndarray | None = None
         self._row_ids = np.full(self.num_vehicles, -1, np.int64)
+
+    def _kept_bound(self) -> float | None:
+        """The bound highway-env keeps where the observation space has none (an error where
+        it keeps none); None where the space is bounded."""
+        inner = self.env.observation_space
+        assert isinstance(inner, spaces.Box)  # checked when the wrapper was made
+        if np.isfinite(np.r_[inner.low.ravel(), inner.high.ravel()]).all():
+            return None
+        return _highway_env_bound(highway_base(self.env).observation_type)
 
     def _folded_space(self, inner: spaces.Box) -> spaces.Box:
         """The 2-D float32 Box of a non-image observation, with finite bounds."""
@@ -293,6 +299,8 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
                 f"{self.env.observation_space}, from {self._inner_space} that this wrapper's "
                 "spaces were built on; wrap an env made with that config instead"
             )
+        if not self._image and not self._bound_given:
+            self._kept_bound()  # a new config may observe features highway-env leaves unbounded
         self._clock = SimulatorClock()
         self._clock.attach(highway_base(self.env).road)
         self._tracker.reset()
@@ -314,6 +322,17 @@ class PredictiveFeatureWrapper(gym.Wrapper, RecordConstructorArgs):
         return observation, reward, terminated, truncated, info
 
     def _augment(
+        self, observation: np.ndarray, info: dict[str, Any]
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The observation with its forecasts; after an error (e.g. in the predictor) the
+        frames recorded are incomplete, so the next ``step`` needs a reset first."""
+        try:
+            return self._with_forecasts(observation, info)
+        except BaseException:
+            self._frame = -1
+            raise
+
+    def _with_forecasts(
         self, observation: np.ndarray, info: dict[str, Any]
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         base = highway_base(self.env)

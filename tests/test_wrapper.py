@@ -254,6 +254,36 @@ def test_features_highway_env_leaves_unbounded_need_a_bound() -> None:
     assert np.abs(observation["observation"]).max() <= 1.0
 
 
+def test_a_reset_to_unbounded_features_is_refused_too() -> None:
+    env = wrapped()
+    env.reset(seed=0)
+    features = ["presence", "x", "y", "vx", "heading"]  # the same (5, 5) space of +-inf
+    with pytest.raises(ValueError, match="leaves the features \\['heading'\\]"):
+        env.reset(options={"config": {"observation": {"type": "Kinematics", "features": features}}})
+
+
+def test_a_failed_prediction_needs_a_reset() -> None:
+    class Failing(ConstantVelocity):
+        fail = False
+
+        def predict_batch(self, history, history_mask, category):
+            if self.fail:
+                raise RuntimeError("the predictor failed")
+            return super().predict_batch(history, history_mask, category)
+
+    predictor = Failing()
+    env = wrapped(predictor=predictor)
+    env.reset(seed=0)
+    predictor.fail = True
+    with pytest.raises(RuntimeError, match="the predictor failed"):
+        env.step(IDLE)
+    predictor.fail = False
+    with pytest.raises(ResetNeeded):  # not a step over half-recorded frames
+        env.step(IDLE)
+    env.reset(seed=0)
+    env.step(IDLE)
+
+
 def test_observations_out_of_bounds_are_clipped_with_a_warning() -> None:
     raw = {"observation": {"type": "Kinematics", "normalize": False}}
     env = PredictiveFeatureWrapper(

@@ -65,6 +65,8 @@ def _locked(path: Path, out: Path) -> IO[str]:
     """``path`` opened and locked, the file that is at ``path`` now (not one a finished run
     removed after this run opened it)."""
     while True:
+        # Again each time: a refused run that made the folder removes it as it lets go.
+        path.parent.mkdir(parents=True, exist_ok=True)
         handle = open(path, "w")
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
