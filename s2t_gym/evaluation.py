@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from s2t_gym.data.highway import recorded_scenario
 from s2t_gym.data.scenes import SceneBatch
 from s2t_gym.envs.config import PredictionConfig, check_int
 from s2t_gym.envs.highway import HighwaySource
@@ -106,9 +107,13 @@ def evaluate(
             raise TypeError(
                 f"evaluate: expected a Predictor or a predictor's name, got {predictor!r}{made}"
             )
+        plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)
         if isinstance(base.source, HighwaySource):
             warn_if_not_trained_on(predictor, base.source.config.scenario)
-        plan, total = _playable(base, _episode_plan(base, episodes, seed), max_windows)
+        # Files recorded from highway-env traffic (``s2t-gym record``), named for their scenario.
+        recorded = [recorded_scenario(name) for name in _played_files(plan)]
+        for scenario in sorted({s for s in recorded if s is not None}):
+            warn_if_not_trained_on(predictor, scenario)
         _warn_if_learned(predictor, plan)
         metrics = DisplacementMetrics() if metrics is None else metrics
         bar = tqdm(
@@ -138,7 +143,8 @@ def evaluate(
         if owned:
             env.close()
     # Only categories the source can produce: highway traffic never holds a pedestrian.
-    possible = set(base.source.categories)
+    only_recordings = bool(recorded) and all(recorded)
+    possible = set(HighwaySource.categories if only_recordings else base.source.categories)
     missing = [
         name
         for name, count in metrics.ade_count.items()
@@ -156,18 +162,23 @@ def evaluate(
     return metrics
 
 
+def _played_files(plan: list[dict[str, Any]]) -> list[str]:
+    """The named episodes (files) among the ``reset`` arguments of a plan."""
+    return [kwargs["options"]["episode"] for kwargs in plan if "options" in kwargs]
+
+
 def _warn_if_learned(predictor: Predictor, plan: list[dict[str, Any]]) -> None:
     """Warn where the weights were trained on sequences of the run: its scores are not
     held-out ones."""
     learned = {Path(name).stem for name in getattr(predictor, "train_files", None) or ()}
-    named = [kwargs["options"]["episode"] for kwargs in plan if "options" in kwargs]
+    named = _played_files(plan)
     seen = sorted(name for name in named if Path(name).stem in learned)
     if seen:
         warnings.warn(
             f"the {predictor.name or type(predictor).__name__} weights were trained on "
             f"{len(seen)} of the {len(named)} sequences scored (e.g. {seen[0]}), so the scores "
             "are not held-out ones; pass weights that never saw them (`heldout` for the "
-            "validation split)",
+            "validation split) or score other files (for recordings: other seeds)",
             stacklevel=3,
         )
 

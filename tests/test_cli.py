@@ -451,3 +451,14 @@ def test_a_crash_in_a_users_predictor_exits_3_with_its_traceback(
     err = capsys.readouterr().err
     assert "Traceback" in err and "return [][1]" in err
     assert err.strip().splitlines()[-1] == "s2t-gym evaluate: unexpected IndexError"
+
+
+def test_an_interrupted_command_says_so(monkeypatch, capsys) -> None:
+    import s2t_gym.cli.export
+
+    def interrupted(args):
+        raise KeyboardInterrupt  # Ctrl-C: no message of its own
+
+    monkeypatch.setattr(s2t_gym.cli.export, "run", interrupted)
+    assert main(["export", "--predictor", "cv", "--out", "sub.txt"]) == 130
+    assert capsys.readouterr().err == "s2t-gym export: interrupted\n"

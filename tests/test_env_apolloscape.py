@@ -162,6 +162,7 @@ def test_positions_beyond_the_limit_are_an_error(data_dir):
         ({"max_agents": True}, TypeError, r"max_agents: expected an int, got True"),
         ({"stride": np.True_}, TypeError, r"stride: expected an int, got np.True_"),
         ({"position_limit": float("inf")}, ValueError, r"position_limit: expected a finite"),
+        ({"position_limit": "20"}, TypeError, r"position_limit: expected a number, got '20'"),
         ({"files": SPARSE}, TypeError, r"files: expected a list of file names"),
         ({"files": []}, ValueError, r"files: got an empty list"),
         ({"split": "test", "files": [SPARSE]}, ValueError, r"split='test' by its own list; give"),
@@ -184,6 +185,8 @@ def test_config_from_instance_dict_and_keywords(data_dir):
     assert env.config.stride == 31 and env.reset(seed=0)[1]["num_windows"] == 2
     swept = ApolloScapeConfig(data_dir=data_dir, stride=np.arange(3, 4)[0], max_agents=np.int32(64))
     assert (swept.stride, swept.max_agents) == (3, 64) and type(swept.stride) is int
+    numpy_limit = ApolloScapeConfig(data_dir=data_dir, position_limit=np.float32(2000))
+    assert type(numpy_limit.position_limit) is float and numpy_limit.position_limit == 2000.0
     with pytest.raises(ValueError, match="did you mean 'stride'"):
         PredictionEnv(config={"data_dir": data_dir, "strde": 2})
     with pytest.raises(ValueError, match=r"render_mode: expected None or one of \['rgb_array'\]"):

@@ -148,6 +148,30 @@ def test_record_command_writes_identical_files_that_load_back(
     assert capsys.readouterr().out.splitlines()[1].split()[:2] == ["cv", "6"]
 
 
+def test_recordings_are_scored_and_trained_on_with_what_fits_them(tmp_path, capsys, caplog) -> None:
+    # merge-v0 with an idle ego: seed 0 ends in a crash before 12 frames, seed 1 does not.
+    args = ["record", "--scenario", "merge-v0", "--ego-policy", "idle", "--episodes", "2"]
+    assert (
+        main([*args, "--seed", "0", "--max-frames", "12", "--quiet", "--out", str(tmp_path)]) == 0
+    )
+    out = capsys.readouterr().out
+    assert (
+        "1 of them highway-env ended" in out
+        and "no window to score or learn: merge-v0_seed0.txt" in out
+    )
+    short, full = (str(tmp_path / f"merge-v0_seed{seed}.txt") for seed in (0, 1))
+    with pytest.warns(UserWarning, match="trained on other traffic .* not merge-v0's"):
+        assert main(["evaluate", "--predictor", "s2tnet", "--files", full, "--quiet"]) == 0
+    assert "no scored pairs" not in caplog.text  # recordings hold no pedestrian to miss
+    train = ["train", "--predictor", "s2tnet", "--steps", "1", "--threads", "1"]
+    train += ["--out", str(tmp_path / "m.pt")]
+    assert main([*train, "--train-files", full]) == 2
+    assert "highway-env recordings, which the default validation" in capsys.readouterr().err
+    assert main([*train, "--train-files", full, "--val-files", short]) == 2
+    assert "--val-files merge-v0_seed0.txt ...: no window of 12 frames" in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()
+
+
 def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:
     assert main(["record", "--scenario", "highway-fats-v0", "--out", str(tmp_path)]) == 2
     assert "Did you mean 'highway-fast-v0'" in capsys.readouterr().err
@@ -162,6 +186,8 @@ def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:
         main(["record", "--seed", "-1", "--out", str(tmp_path / "never")])
     assert error.value.code == 2 and "--seed: expected an integer >= 0" in capsys.readouterr().err
     assert json.dumps(os.listdir(tmp_path)) == '["file"]'
+    assert main(["record", "--out", ""]) == 2
+    assert "--out: name the folder" in capsys.readouterr().err
 
 
 def test_evaluate_command_on_highway_writes_the_library_numbers(tmp_path, capsys) -> None:

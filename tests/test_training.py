@@ -452,13 +452,14 @@ def test_a_run_is_never_overwritten_nor_resumed_onto_other_terms(
         train("s2tnet", windows, held_out, out, shorter, SMALL, resume=True, progress=False)
     saving_less = TrainConfig(steps=6, **{**FAST, "checkpoint_every": 3})  # learns the same
     state = torch.load(f"{out}.state.pt", weights_only=True)
-    torch.save({**state, "threads": 2}, f"{out}.state.pt")  # as if saved on two threads
+    threads = torch.get_num_threads()
+    torch.save({**state, "threads": threads + 1}, f"{out}.state.pt")  # saved on more threads
     with caplog.at_level("WARNING", logger="s2t_gym.training"):
         summary = train(
             "s2tnet", windows, held_out, out, saving_less, SMALL, resume=True, progress=False
         )
     assert summary["step"] == 6
-    assert "resuming on 1 threads a run saved on 2" in caplog.text
+    assert f"resuming on {threads} threads a run saved on {threads + 1}" in caplog.text
     published = torch.load(out, weights_only=True)
     torch.save(published, f"{out}.state.pt")  # a model where the state should be
     with pytest.raises(ValueError, match=r"m.pt.state.pt: not a training state \(no optimizer"):
@@ -645,6 +646,12 @@ def test_a_batch_with_every_agent_removed_still_takes_a_step(windows):
 def test_settings_that_would_train_backwards_are_refused(setting, message):
     with pytest.raises(ValueError, match=message):
         TrainConfig(**setting)
+
+
+def test_validation_without_windows_is_refused(tmp_path, windows):
+    empty = windows[np.zeros(0, np.int64)]
+    with pytest.raises(ValueError, match="val_windows: no validation windows"):
+        train("s2tnet", windows, empty, tmp_path / "m.pt", TrainConfig(steps=1), progress=False)
 
 
 def test_the_noam_schedule_needs_a_model_width(tmp_path, windows):

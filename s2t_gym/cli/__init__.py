@@ -90,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"s2t-gym {args.command}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as error:
-        print(f"s2t-gym {args.command}: {error or 'interrupted'}", file=sys.stderr)
+        print(f"s2t-gym {args.command}: {str(error) or 'interrupted'}", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as error:
         traceback.print_exc()

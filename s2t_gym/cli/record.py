@@ -66,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_ego_actions(args.scenario)
     highway_config(args.simulation_frequency)
+    if not args.out:
+        raise ValueError("--out: name the folder to write the recordings in")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {out}: exists and is not a folder")
@@ -81,11 +83,20 @@ def run(args: argparse.Namespace) -> int:
         simulation_frequency=args.simulation_frequency,
     )
     frames = rows = 0
+    short = []
     for sequence in tqdm(episodes, total=args.episodes, unit="episode", disable=args.quiet):
         write_sequence(sequence, out / f"{sequence.name}.txt")
-        frames += int(sequence.frame_id.max()) + 1
+        length = int(sequence.frame_id.max()) + 1
+        frames += length
         rows += sequence.num_rows
+        if length < WINDOW_STEPS:
+            short.append(f"{sequence.name}.txt")
     print(
         f"wrote {args.episodes} episodes of {args.scenario} ({frames} frames, {rows} rows) to {out}"
     )
+    if short:
+        print(
+            f"{len(short)} of them highway-env ended (a crash, or the ego arrived) before "
+            f"{WINDOW_STEPS} frames, so they hold no window to score or learn: {', '.join(short)}"
+        )
     return EXIT_OK

@@ -21,6 +21,8 @@ import torch.distributed as dist
 from s2t_gym.cli import EXIT_OK
 from s2t_gym.cli.common import finite_float, nonnegative_int, positive_float, positive_int
 from s2t_gym.data.apolloscape import load_windows, select_files, train_files
+from s2t_gym.data.highway import recorded_scenario
+from s2t_gym.data.scenes import WINDOW_STEPS
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.predictors.learned import LearnedPredictor, config_from_dict, learned_predictor_class
 from s2t_gym.training import SELECTION_KEY, Recipe, TrainConfig, train
@@ -233,6 +235,12 @@ def run(args: argparse.Namespace) -> int:
     recipe_files = recipe.train_files if recipe is not None else None
     if args.val_files is not None:
         val_names = args.val_files
+    elif args.train_files is not None and all(map(recorded_scenario, args.train_files)):
+        raise ValueError(
+            f"--train-files {args.train_files[0]} ...: highway-env recordings, which the "
+            "default validation on ApolloScape's held-out files does not fit; name the files "
+            "to validate on with --val-files (other recordings), or --val-files none"
+        )
     elif recipe_files is not None:
         val_names = [n for n in VALIDATION_FILES if n not in recipe_files]
     else:
@@ -254,10 +262,16 @@ def run(args: argparse.Namespace) -> int:
         ", half of them played backwards" if config.backwards else "",
         len(val_paths),
     )
+    val_windows = load_windows(val_paths) if val_paths else None
+    if val_windows is not None and len(val_windows) == 0:
+        raise ValueError(
+            f"--val-files {val_paths[0].name} ...: no window of {WINDOW_STEPS} frames in "
+            "them; validate on longer sequences (record them with a larger --max-frames)"
+        )
     summary = train(
         args.predictor,
         train_windows,
-        load_windows(val_paths) if val_paths else None,
+        val_windows,
         args.out,
         config,
         model_config,

@@ -31,7 +31,10 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
+import re
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
@@ -56,6 +59,7 @@ EGO_POLICIES = ("headway", "idle")
 META_ACTIONS = "DiscreteMetaAction"
 """The highway-env action type that the recorded ego's policies choose from."""
 _CLOCK_TOLERANCE = 1e-9
+_RECORDING_NAME = re.compile(r"(?P<scenario>[\w.-]+-v\d+)_seed\d+")
 
 # intersection-v0 sets these IDMVehicle class attributes on reset and never restores them,
 # which would change every later scenario of the process. Restoring the import-time values
@@ -348,6 +352,12 @@ class TrafficRecorder:
 def episode_name(scenario: str, seed: int) -> str:
     """Name (and file stem) of the recording of ``scenario`` under ``seed``."""
     return f"{scenario}_seed{seed}"
+
+
+def recorded_scenario(name: str | os.PathLike[str]) -> str | None:
+    """The scenario whose recording a file's ``name`` is (``episode_name``'s form), or None."""
+    match = _RECORDING_NAME.fullmatch(Path(name).stem)
+    return match["scenario"] if match else None
 
 
 def record_episode(

@@ -46,7 +46,7 @@ class PredictionConfig:
         owner = type(self).__name__
         object.__setattr__(self, "max_agents", check_int(owner, "max_agents", self.max_agents, 1))
         limit = self.position_limit
-        if isinstance(limit, bool) or not isinstance(limit, (int, float)):
+        if isinstance(limit, (bool, np.bool_)) or not isinstance(limit, numbers.Real):
             raise TypeError(f"{owner}.position_limit: expected a number, got {limit!r}")
         if not (math.isfinite(limit) and limit > 0):
             raise ValueError(f"{owner}.position_limit: expected a finite number > 0, got {limit}")

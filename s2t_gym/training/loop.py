@@ -15,7 +15,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from s2t_gym.data.scenes import SceneBatch
+from s2t_gym.data.scenes import WINDOW_STEPS, SceneBatch
 from s2t_gym.metrics import DisplacementMetrics
 from s2t_gym.predictors.learned import (
     LearnedPredictor,
@@ -141,7 +141,11 @@ def _train(
 
     train_files = sorted({Path(str(source)).name for source in train_windows.source})
     if val_windows is not None and len(val_windows) == 0:
-        val_windows = None  # no windows: a run without validation
+        raise ValueError(
+            "val_windows: no validation windows (a file shorter than one window of "
+            f"{WINDOW_STEPS} frames has none); validate on longer files, or pass None to "
+            "train without validation"
+        )
     val_files = (
         sorted({Path(str(s)).name for s in val_windows.source}) if val_windows is not None else []
     )
