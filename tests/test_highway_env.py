@@ -148,27 +148,33 @@ def test_record_command_writes_identical_files_that_load_back(
     assert capsys.readouterr().out.splitlines()[1].split()[:2] == ["cv", "6"]
 
 
-def test_recordings_are_scored_and_trained_on_with_what_fits_them(tmp_path, capsys, caplog) -> None:
+def test_recordings_are_scored_and_trained_on_with_what_fits_them(tmp_path, capsys, caplog):
     # merge-v0 with an idle ego: seed 0 ends in a crash before 12 frames, seed 1 does not.
     args = ["record", "--scenario", "merge-v0", "--ego-policy", "idle", "--episodes", "2"]
-    assert (
-        main([*args, "--seed", "0", "--max-frames", "12", "--quiet", "--out", str(tmp_path)]) == 0
-    )
+    args += ["--seed", "0", "--max-frames", "12", "--quiet", "--out", str(tmp_path)]
+    assert main(args) == 0
     out = capsys.readouterr().out
-    assert (
-        "1 of them highway-env ended" in out
-        and "no window to score or learn: merge-v0_seed0.txt" in out
-    )
+    assert "1 of them highway-env ended" in out and "learn: merge-v0_seed0.txt" in out
     short, full = (str(tmp_path / f"merge-v0_seed{seed}.txt") for seed in (0, 1))
     with pytest.warns(UserWarning, match="trained on other traffic .* not merge-v0's"):
         assert main(["evaluate", "--predictor", "s2tnet", "--files", full, "--quiet"]) == 0
     assert "no scored pairs" not in caplog.text  # recordings hold no pedestrian to miss
+
     train = ["train", "--predictor", "s2tnet", "--steps", "1", "--threads", "1"]
     train += ["--out", str(tmp_path / "m.pt")]
-    assert main([*train, "--train-files", full]) == 2
-    assert "highway-env recordings, which the default validation" in capsys.readouterr().err
-    assert main([*train, "--train-files", full, "--val-files", short]) == 2
-    assert "--val-files merge-v0_seed0.txt ...: no window of 12 frames" in capsys.readouterr().err
+    recipe = ["--recipe", "highway", "--decay-steps", "0"]  # the shipped weights' recordings
+    refused = [
+        (["--train-files", full], "(merge-v0_seed1.txt, ...) are highway-env recordings"),
+        (recipe, "(highway-fast-v0_seed0.txt, ...) are highway-env recordings"),
+        (["--train-files", full, "--val-files", short], "merge-v0_seed0.txt ...: no window"),
+    ]
+    for options, message in refused:
+        assert main([*train, *options]) == 2
+        assert message in capsys.readouterr().err
+    (tmp_path / "prediction_train").mkdir()
+    os.replace(full, tmp_path / "prediction_train" / "merge-v0_seed1.txt")
+    assert main([*train, "--data-dir", str(tmp_path)]) == 2  # a folder of recordings
+    assert "(merge-v0_seed1.txt, ...) are highway-env recordings" in capsys.readouterr().err
     assert not (tmp_path / "m.pt").exists()
 
 

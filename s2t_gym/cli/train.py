@@ -233,13 +233,16 @@ def run(args: argparse.Namespace) -> int:
     model_config = parse_model_settings(cls, args.set, recipe.model_config if recipe else None)
     config = train_config(args, recipe, world)
     recipe_files = recipe.train_files if recipe is not None else None
+    named_train = args.train_files if args.train_files is not None else recipe_files
+    if named_train is None and args.val_files is None:
+        named_train = [path.name for path in train_files(args.data_dir)]
     if args.val_files is not None:
         val_names = args.val_files
-    elif args.train_files is not None and all(map(recorded_scenario, args.train_files)):
+    elif named_train and all(map(recorded_scenario, named_train)):
         raise ValueError(
-            f"--train-files {args.train_files[0]} ...: highway-env recordings, which the "
-            "default validation on ApolloScape's held-out files does not fit; name the files "
-            "to validate on with --val-files (other recordings), or --val-files none"
+            f"the training files ({Path(named_train[0]).name}, ...) are highway-env recordings, "
+            "which the default validation on ApolloScape's held-out files does not fit; name "
+            "the files to validate on with --val-files (other recordings), or --val-files none"
         )
     elif recipe_files is not None:
         val_names = [n for n in VALIDATION_FILES if n not in recipe_files]
