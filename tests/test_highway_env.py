@@ -176,6 +176,12 @@ def test_recordings_are_scored_and_trained_on_with_what_fits_them(tmp_path, caps
     assert main([*train, "--data-dir", str(tmp_path)]) == 2  # a folder of recordings
     assert "(merge-v0_seed1.txt, ...) are highway-env recordings" in capsys.readouterr().err
     assert not (tmp_path / "m.pt").exists()
+    for split in ("validation", "train"):  # ApolloScape's split, not the folder's
+        assert (
+            main(["evaluate", "--predictor", "cv", "--data-dir", str(tmp_path), "--split", split])
+            == 2
+        )
+        assert "lacks 8 of the 8 it holds out" in capsys.readouterr().err
 
 
 def test_record_command_rejects_bad_options(tmp_path, capsys) -> None:

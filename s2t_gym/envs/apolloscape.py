@@ -91,6 +91,8 @@ class ApolloScapeSource:
             paths = [test_file(config.data_dir)]
         else:
             names = config.files
+            if names is None and config.split in ("validation", "train"):
+                _check_split_files(config)
             if names is None and config.split == "validation":
                 names = VALIDATION_FILES
             paths = select_files(config.data_dir, names)
@@ -144,3 +146,15 @@ class ApolloScapeSource:
                 "it has no episode to play"
             )
         return windows
+
+
+def _check_split_files(config: ApolloScapeConfig) -> None:
+    """Raise unless the folder holds the split's files: the fixed split names ApolloScape's."""
+    held = [p.name for p in select_files(config.data_dir)]
+    missing = [name for name in VALIDATION_FILES if name not in held]
+    if missing:
+        raise FileNotFoundError(
+            f"split={config.split!r} divides ApolloScape's 53 training files, and the folder "
+            f"lacks {len(missing)} of the {len(VALIDATION_FILES)} it holds out ({missing[0]}, "
+            f"...; it holds {held[0]}, ...); choose its files with files=[...] (--files)"
+        )
