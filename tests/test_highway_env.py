@@ -139,6 +139,12 @@ def test_record_command_writes_identical_files_that_load_back(
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
         sequence = read_sequence(tmp_path / "a" / name)
         assert sequence.frame_id.max() == 13
+    first = (tmp_path / "a" / names[0]).read_bytes()
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0  # the same recordings again
+    longer = [a if a != "14" else "16" for a in args]
+    assert main([*longer, "--out", str(tmp_path / "a")]) == 2
+    assert "another recording of this scenario and seed is there" in capsys.readouterr().err
+    assert (tmp_path / "a" / names[0]).read_bytes() == first
     windows = load_windows(sorted((tmp_path / "a").iterdir()))
     assert windows.batch_size == 2 * 3
     # Files of one's own need no ApolloScape folder; two of one name are two episodes.

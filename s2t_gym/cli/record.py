@@ -1,7 +1,8 @@
 """``s2t-gym record``: highway-env traffic to ApolloScape-format sequence files.
 
 Episode ``k`` is simulated from ``reset(seed=--seed + k)`` and written to
-``--out/<scenario>_seed<seed + k>.txt``; the same options write byte-identical files.
+``--out/<scenario>_seed<seed + k>.txt``; the same options write byte-identical files, and a
+file of that name from other options is an error, never replaced.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ import argparse
 import os
 from pathlib import Path
 
+from s2t_gym.atomic import write_text_atomic
 from s2t_gym.cli import EXIT_OK
 from s2t_gym.cli.common import nonnegative_int, positive_int, window_frames
-from s2t_gym.data.apolloscape import write_sequence
+from s2t_gym.data.apolloscape import format_sequence
 from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
@@ -85,7 +87,16 @@ def run(args: argparse.Namespace) -> int:
     frames = rows = 0
     short = []
     for sequence in tqdm(episodes, total=args.episodes, unit="episode", disable=args.quiet):
-        write_sequence(sequence, out / f"{sequence.name}.txt")
+        path, text = out / f"{sequence.name}.txt", format_sequence(sequence)
+        # A name holds the scenario and seed only: the same name recorded with other options
+        # is another recording, which must not silently replace (or sit beside) the first.
+        if path.exists() and path.read_text() != text:
+            raise FileExistsError(
+                f"{path}: another recording of this scenario and seed is there (other "
+                "--max-frames, --ego-policy or --simulation-frequency, or another highway-env); "
+                "record into another --out, or delete it"
+            )
+        write_text_atomic(path, text)
         length = int(sequence.frame_id.max()) + 1
         frames += length
         rows += sequence.num_rows
