@@ -102,6 +102,21 @@ def test_unknown_options_and_bad_values_are_clear_errors() -> None:
     env = gym.make(ENV_ID, **SMALL)
     with pytest.raises(ValueError, match="no named ones"):
         env.reset(options={"episode": "highway-fast-v0_seed1"})
+    with pytest.raises(ValueError, match="no option 'vehicle_count' .did you mean 'vehicles_co"):
+        gym.make(ENV_ID, highway_env_config={"vehicle_count": 10})  # highway-env would ignore it
+    with pytest.raises(ValueError, match=r"config\['simulation_frequency'\]: frames are 0.5 s"):
+        gym.make(ENV_ID, highway_env_config={"simulation_frequency": 15})
+    with pytest.raises(TypeError, match="highway_env_config: expected a dict"):
+        gym.make(ENV_ID, highway_env_config=[("vehicles_count", 10)])
+
+
+def test_highway_env_options_reach_the_simulated_traffic() -> None:
+    def agents_at_the_first_window(**options) -> int:
+        observation, _ = gym.make(ENV_ID, **SMALL, **options).reset(seed=0)
+        return int(observation["history_mask"][:, -1].sum())
+
+    fewer = agents_at_the_first_window(highway_env_config={"vehicles_count": 10})
+    assert fewer == 11 < agents_at_the_first_window()  # 10 others and the ego
 
 
 def test_rgb_array_frame_is_not_blank() -> None:

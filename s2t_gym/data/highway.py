@@ -268,6 +268,22 @@ def check_ego_actions(scenario: str) -> str:
     return scenario
 
 
+def check_highway_env_options(scenario: str, config: Mapping[str, Any]) -> None:
+    """Raise on a key of ``config`` that ``scenario``'s env has no option of (highway-env
+    would ignore it without a word)."""
+    entry_point = cast(str, gym.spec(check_scenario(scenario)).entry_point)
+    default_config = getattr(load_env_creator(entry_point), "default_config", None)
+    known = sorted(default_config()) if default_config else []
+    for key in config:
+        if known and key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(
+                f"highway_env_config: {scenario} has no option {key!r}{hint}; its options: "
+                f"{', '.join(known)}"
+            )
+
+
 def _check_ego_policy(policy: str) -> None:
     if policy not in EGO_POLICIES:
         raise ValueError(f"ego_policy: expected one of {', '.join(EGO_POLICIES)}, got {policy!r}")

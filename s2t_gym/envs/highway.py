@@ -22,6 +22,7 @@ weights renormalised over the categories present.
 from __future__ import annotations
 
 import difflib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +32,7 @@ from s2t_gym.data.highway import (
     DEFAULT_SIMULATION_FREQUENCY,
     EGO_POLICIES,
     check_ego_actions,
+    check_highway_env_options,
     highway_config,
     make_highway_env,
     record_episode,
@@ -62,6 +64,9 @@ class HighwayConfig(PredictionConfig):
     """How the ego drives: 'headway' (slow down under a 1.5 s gap) or 'idle'."""
     simulation_frequency: int = DEFAULT_SIMULATION_FREQUENCY
     """highway-env's integration rate (Hz), a multiple of 2 so a frame is whole steps."""
+    highway_env_config: Mapping[str, Any] | None = None
+    """highway-env config on top of the scenario's (e.g. ``{"vehicles_count": 20,
+    "other_vehicles_type": ...}``); its frequencies are the two above."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -78,7 +83,18 @@ class HighwayConfig(PredictionConfig):
                 f"got {self.ego_policy!r}{hint}"
             )
         check_ego_actions(self.scenario)
-        highway_config(self.simulation_frequency)
+        extra = self.highway_env_config
+        if extra is not None and not (
+            isinstance(extra, Mapping) and all(isinstance(key, str) for key in extra)
+        ):
+            raise TypeError(
+                f"{owner}.highway_env_config: expected a dict of highway-env options, got "
+                f"{extra!r}"
+            )
+        if extra is not None:
+            check_highway_env_options(self.scenario, extra)
+            object.__setattr__(self, "highway_env_config", dict(extra))
+        highway_config(self.simulation_frequency, extra)
 
     def make_source(self) -> HighwaySource:
         return HighwaySource(self)
@@ -110,7 +126,9 @@ class HighwaySource:
             )
         if self._env is None:
             self._env = make_highway_env(
-                self.config.scenario, simulation_frequency=self.config.simulation_frequency
+                self.config.scenario,
+                simulation_frequency=self.config.simulation_frequency,
+                config=self.config.highway_env_config,
             )
         for _ in range(MAX_ATTEMPTS):
             sequence = record_episode(
@@ -123,9 +141,10 @@ class HighwaySource:
             windows = make_windows(sequence, self.config.stride)
             if windows.batch_size:
                 return windows
+        hint = "" if self.config.ego_policy == "headway" else "; try ego_policy='headway'"
         raise RuntimeError(
             f"{self.config.scenario}: {MAX_ATTEMPTS} simulated episodes in a row ended before "
-            f"{WINDOW_STEPS} frames; try ego_policy='headway'"
+            f"{WINDOW_STEPS} frames{hint}"
         )
 
     def close(self) -> None:
