@@ -88,8 +88,7 @@ class HighwayConfig(PredictionConfig):
             isinstance(extra, Mapping) and all(isinstance(key, str) for key in extra)
         ):
             raise TypeError(
-                f"{owner}.highway_env_config: expected a dict of highway-env options, got "
-                f"{extra!r}"
+                f"{owner}.highway_env_config: expected a dict of highway-env options, got {extra!r}"
             )
         if extra is not None:
             check_highway_env_options(self.scenario, extra)
