@@ -111,8 +111,8 @@ def evaluate(
         if isinstance(base.source, HighwaySource):
             warn_if_not_trained_on(predictor, base.source.config.scenario)
         # Files recorded from highway-env traffic (``s2t-gym record``), named for their scenario.
-        recorded = [recorded_scenario(name) for name in _played_files(plan)]
-        for scenario in sorted({s for s in recorded if s is not None}):
+        recorded = {s for s in map(recorded_scenario, _played_files(plan)) if s is not None}
+        for scenario in sorted(recorded):
             warn_if_not_trained_on(predictor, scenario)
         _warn_if_learned(predictor, plan)
         metrics = DisplacementMetrics() if metrics is None else metrics
@@ -143,8 +143,7 @@ def evaluate(
         if owned:
             env.close()
     # Only categories the source can produce: highway traffic never holds a pedestrian.
-    only_recordings = bool(recorded) and all(recorded)
-    possible = set(HighwaySource.categories if only_recordings else base.source.categories)
+    possible = set(base.source.categories)
     missing = [
         name
         for name, count in metrics.ade_count.items()

@@ -180,6 +180,7 @@ def test_recordings_are_scored_and_trained_on_with_what_fits_them(tmp_path, caps
     with pytest.warns(UserWarning, match="trained on other traffic .* not merge-v0's"):
         assert main(["evaluate", "--predictor", "s2tnet", "--files", full, "--quiet"]) == 0
     assert "no scored pairs" not in caplog.text  # recordings hold no pedestrian to miss
+    assert gym.make("s2t_gym/ApolloScape-v0", files=[full]).unwrapped.source.categories == (1, 2)
 
     train = ["train", "--predictor", "s2tnet", "--steps", "1", "--threads", "1"]
     train += ["--out", str(tmp_path / "m.pt")]

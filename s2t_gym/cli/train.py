@@ -233,9 +233,9 @@ def run(args: argparse.Namespace) -> int:
     model_config = parse_model_settings(cls, args.set, recipe.model_config if recipe else None)
     config = train_config(args, recipe, world)
     recipe_files = recipe.train_files if recipe is not None else None
-    named_train = args.train_files if args.train_files is not None else recipe_files
-    if named_train is None and args.val_files is None:
-        named_train = [path.name for path in train_files(args.data_dir)]
+    # Without --train-files or a recipe's: every file of the folder, less the held-out ones.
+    listed = train_files(args.data_dir) if args.train_files is None and recipe_files is None else []
+    named_train = args.train_files or recipe_files or [path.name for path in listed]
     if args.val_files is not None:
         val_names = args.val_files
     elif named_train and all(map(recorded_scenario, named_train)):
@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
         train_paths = select_files(args.data_dir, recipe_files)
     elif args.train_files is None:
         held = {p.name for p in val_paths}
-        train_paths = [p for p in train_files(args.data_dir) if p.name not in held]
+        train_paths = [p for p in listed if p.name not in held]
     else:
         train_paths = select_files(args.data_dir, args.train_files)
     train_windows = load_windows(train_paths, backwards=config.backwards)

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from s2t_gym.data.apolloscape import read_sequence, select_files, test_file
-from s2t_gym.data.scenes import CATEGORIES, WINDOW_STEPS, SceneBatch
+from s2t_gym.data.highway import recorded_scenario
+from s2t_gym.data.scenes import BIG_VEHICLE, CATEGORIES, SMALL_VEHICLE, WINDOW_STEPS, SceneBatch
 from s2t_gym.data.splits import VALIDATION_FILES
 from s2t_gym.data.windows import make_test_windows, make_windows
 from s2t_gym.envs.config import PredictionConfig, check_int
@@ -90,15 +91,15 @@ class ApolloScapeSource:
         if config.split == "test":
             paths = [test_file(config.data_dir)]
         else:
-            names = config.files
-            if names is None and config.split in ("validation", "train"):
-                _check_split_files(config)
-            if names is None and config.split == "validation":
-                names = VALIDATION_FILES
-            paths = select_files(config.data_dir, names)
-            if config.files is None and config.split == "train":
-                paths = [p for p in paths if p.name not in VALIDATION_FILES]
+            paths = select_files(config.data_dir, config.files)
+            if config.files is None and config.split != "all":
+                _check_split_files(config.split, paths)
+                held_out = config.split == "validation"
+                paths = [p for p in paths if (p.name in VALIDATION_FILES) == held_out]
         self.paths: tuple[Path, ...] = tuple(paths)
+        if all(recorded_scenario(p) for p in self.paths):
+            # Recordings of highway-env traffic (``s2t-gym record``) hold vehicles only.
+            self.categories = (SMALL_VEHICLE, BIG_VEHICLE)
         file_names = [p.name for p in self.paths]
         # Two files of one name (recordings in two folders) are each named by their path.
         self._names = tuple(p.name if file_names.count(p.name) == 1 else str(p) for p in self.paths)
@@ -148,13 +149,13 @@ class ApolloScapeSource:
         return windows
 
 
-def _check_split_files(config: ApolloScapeConfig) -> None:
-    """Raise unless the folder holds the split's files: the fixed split names ApolloScape's."""
-    held = [p.name for p in select_files(config.data_dir)]
+def _check_split_files(split: str, paths: list[Path]) -> None:
+    """Raise unless ``paths`` hold the files ``split`` divides: ApolloScape's, by name."""
+    held = [p.name for p in paths]
     missing = [name for name in VALIDATION_FILES if name not in held]
     if missing:
         raise FileNotFoundError(
-            f"split={config.split!r} divides ApolloScape's 53 training files, and the folder "
+            f"split={split!r} divides ApolloScape's 53 training files, and the folder "
             f"lacks {len(missing)} of the {len(VALIDATION_FILES)} it holds out ({missing[0]}, "
             f"...; it holds {held[0]}, ...); choose its files with files=[...] (--files)"
         )

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from s2t_gym.atomic import replace_atomically
+from s2t_gym.data.highway import recorded_scenario
 from s2t_gym.data.scenes import HEADING, X, Y
 from s2t_gym.predictors.base import Predictor, predictor_class, registered_predictors
 
@@ -345,7 +346,7 @@ def warn_if_not_trained_on(predictor: Predictor, scenario: str) -> None:
     Predictors without recorded training files pass silently.
     """
     files = getattr(predictor, "train_files", None) or ()
-    scenarios = sorted({name.partition("_seed")[0] for name in files if "_seed" in name})
+    scenarios = sorted({s for s in map(recorded_scenario, files) if s is not None})
     if not files or scenario in scenarios:
         return
     learned = f"{', '.join(scenarios)} traffic" if scenarios else f"other traffic ({files[0]}, ...)"
